@@ -1,0 +1,1 @@
+"""DAQ abstraction and its backends: sim, serial (TankDAQ-S), CAN (TankDAQ-C)."""

@@ -1,0 +1,240 @@
+"""The DAQ abstraction: small, like python-can's BusABC.
+
+A DAQ is opened, describes itself, exchanges outputs for inputs once per control period,
+can be safe-stopped (outputs to 0, ESTOP) and closed. Backends work in raw device units
+(DAC / ADC counts); engineering units live above them in `drivers.calibration`.
+
+Backends are chosen by name (`open_daq("serial", port=...)`), raise only `DAQError`
+subclasses with messages that say what to do, count every anomaly in `LinkStats` and
+surface it as a `LinkEvent` (drained by the loop with `poll_events()`).
+"""
+
+from __future__ import annotations
+
+import abc
+import collections
+import enum
+import importlib
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+
+class Status(enum.IntFlag):
+    """The TankDAQ status byte (same bits on serial and CAN)."""
+
+    WDT_TRIPPED = 0x01
+    ESTOP = 0x02
+    HIGH_LEVEL = 0x04
+    ADC_FAULT = 0x08
+    OUTPUT_CLAMPED = 0x10
+
+    @classmethod
+    def names(cls, value: int) -> list[str]:
+        return [f.name for f in cls if value & f.value and f.name]
+
+
+# ---------------------------------------------------------------------------------------------
+# Errors: one family, clear messages.
+
+
+class DAQError(Exception):
+    """Base of every DAQ error."""
+
+
+class PortAbsent(DAQError):
+    """The port, interface or channel does not exist or cannot be opened."""
+
+
+class DeviceSilent(DAQError):
+    """The device did not answer in time."""
+
+
+class ProtocolError(DAQError):
+    """The device answered something the protocol does not allow."""
+
+
+class DeviceNack(ProtocolError):
+    """The device refused a request (NACK with a code)."""
+
+    CODES = {1: "bad CRC", 2: "bad length", 3: "unknown type", 4: "value out of range",
+             5: "outputs locked"}
+
+    def __init__(self, code: int, request: str = ""):
+        self.code = code
+        what = self.CODES.get(code, f"unknown code {code}")
+        super().__init__(f"device refused {request or 'request'}: NACK {code} ({what})")
+
+
+class DeviceFault(DAQError):
+    """A latched device fault (watchdog, ESTOP) keeps the outputs at 0."""
+
+
+class LinkLost(DAQError):
+    """The link went away (port unplugged, bus off, heartbeat lost) and did not come back."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Data
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """What the device says about itself (HELLO on serial, heartbeat + config on CAN)."""
+
+    backend: str
+    proto: int = 1
+    fw_version: int = 0
+    device_id: int = 0
+    n_ai: int = 4
+    n_ao: int = 2
+    adc_bits: int = 12
+    dac_bits: int = 12
+    min_period_us: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class RawReading:
+    """One EXCHANGE answer in device units."""
+
+    t_device_s: float  # device clock (unwrapped by the driver), s
+    ai: tuple[int, ...]  # ADC counts, one per level sensor
+    status: int  # Status bits
+    ao_applied: tuple[int, ...]  # DAC counts the board actually applied
+    rtt_s: float = 0.0  # host round-trip time of the exchange
+
+
+@dataclass
+class LinkStats:
+    """Counters every backend keeps. Nothing is hidden: every anomaly increments one."""
+
+    requests: int = 0
+    frames_tx: int = 0
+    frames_rx: int = 0
+    crc_errors: int = 0
+    garbage_bytes: int = 0
+    timeouts: int = 0
+    retries: int = 0
+    nacks: int = 0
+    seq_mismatches: int = 0
+    reconnects: int = 0
+    bus_errors: int = 0
+    heartbeat_losses: int = 0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """An anomaly on the link, for the event log (`kind` is a short machine-readable word)."""
+
+    t_mono: float
+    kind: str
+    message: str
+    data: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# The interface
+
+
+class DAQ(abc.ABC):
+    """A TankDAQ-like device: n_ai level sensors, n_ao pumps, in counts."""
+
+    backend: str = "?"
+
+    def __init__(self) -> None:
+        self.stats = LinkStats()
+        self._events: collections.deque[LinkEvent] = collections.deque(maxlen=10000)
+        self._is_open = False
+
+    # -- lifecycle
+    @abc.abstractmethod
+    def open(self) -> DeviceInfo:
+        """Connect, identify the device, set up its watchdog. Returns its description."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Outputs to 0 (best effort), then release the port. Idempotent."""
+
+    @abc.abstractmethod
+    def describe(self) -> DeviceInfo:
+        """The device description obtained on open."""
+
+    # -- the periodic traffic
+    @abc.abstractmethod
+    def exchange(self, ao: tuple[int, ...] | list[int]) -> RawReading:
+        """Set the outputs (DAC counts) and return the inputs sampled at that moment.
+
+        Must return within one period or raise DeviceSilent; never returns a corrupted
+        reading.
+        """
+
+    # -- faults
+    @abc.abstractmethod
+    def estop(self) -> int:
+        """Latch ESTOP on the device (outputs to 0 until clear_faults). Returns status."""
+
+    @abc.abstractmethod
+    def clear_faults(self) -> int:
+        """Clear latched faults (WDT_TRIPPED, ESTOP). Returns status."""
+
+    def safe_stop(self) -> None:
+        """Leave the rig safe: outputs to 0 and ESTOP, never raising."""
+        try:
+            self.exchange((0,) * self.describe().n_ao)
+        except Exception as e:  # noqa: BLE001 - safe-stop must not raise
+            self._event("safe_stop", f"zeroing outputs failed: {e}")
+        try:
+            self.estop()
+        except Exception as e:  # noqa: BLE001
+            self._event("safe_stop", f"ESTOP failed: {e}")
+
+    # -- observability
+    def poll_events(self) -> list[LinkEvent]:
+        """Events since the last call (link anomalies, reconnects...)."""
+        out = list(self._events)
+        self._events.clear()
+        return out
+
+    def _event(self, kind: str, message: str, **data: Any) -> None:
+        self._events.append(LinkEvent(time.monotonic(), kind, message, data))
+
+    # -- context manager
+    def __enter__(self) -> DAQ:
+        if not self._is_open:
+            self.open()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Backends by name
+
+
+BACKENDS = {
+    "sim": "drivers.sim:SimDAQ",
+    "serial": "drivers.serial:SerialDAQ",
+    "can": "drivers.can:CanDAQ",
+}
+
+
+def backend_class(name: str) -> type[DAQ]:
+    try:
+        target = BACKENDS[name]
+    except KeyError:
+        raise DAQError(f"unknown DAQ backend {name!r}; choose one of {', '.join(BACKENDS)}") from None
+    modname, clsname = target.split(":")
+    return getattr(importlib.import_module(modname), clsname)
+
+
+def open_daq(name: str, **options: Any) -> DAQ:
+    """Create (not yet open) the backend `name` with its options."""
+    return backend_class(name)(**options)

@@ -1,0 +1,1 @@
+"""The rig subcommands, one module each (loaded lazily by rig.cli)."""

@@ -1,0 +1,448 @@
+"""The rig configuration: one TOML file, validated on load.
+
+The schema is a tree of frozen dataclasses. Each field carries its allowed range or choices
+in its metadata, so validation, the error messages and the example config all come from one
+place. Without a file, the defaults describe the simulated coupled-tanks rig.
+
+Errors a user can make (unknown key, wrong type, value out of range) raise ConfigError with
+one line naming the key, the value and what is allowed; the CLI turns it into exit code 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration value a user supplied is not acceptable (one line, exit code 2)."""
+
+
+def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
+       lo_open: bool = False, choices: tuple | None = None, length: int | None = None) -> Any:
+    """A config field with its constraints and its one-line documentation."""
+    meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices,
+            "length": length}
+    if isinstance(default, list):
+        return field(default_factory=lambda d=default: list(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _sub(cls: type) -> Any:
+    return field(default_factory=cls, metadata={"doc": cls.__doc__ or ""})
+
+
+# ---------------------------------------------------------------------------------------------
+# DAQ
+
+
+@dataclass(frozen=True)
+class SerialConfig:
+    """TankDAQ serial backend (pyserial)."""
+
+    port: str = _f("", "pyserial port name or URL, e.g. /dev/ttyACM0 or socket://host:port")
+    baud: int = _f(115200, "baud rate", choices=(115200, 230400, 460800, 921600))
+    watchdog_ms: int = _f(500, "device watchdog timeout set on open (0 disables)", lo=0, hi=65535)
+    reconnect_s: float = _f(10.0, "give up reconnecting after this long", lo=0.0)
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """TankDAQ CAN backend (python-can)."""
+
+    interface: str = _f("virtual", "python-can interface: socketcan, slcan, pcan, kvaser, virtual, ...")
+    channel: str = _f("tankdaq", "python-can channel, e.g. can0, /dev/ttyACM0 (slcan), or a name")
+    bitrate: int = _f(500000, "bit rate in bit/s", lo=10000, hi=1000000)
+    node: int = _f(1, "TankDAQ node id", lo=1, hi=15)
+    heartbeat_timeout_s: float = _f(0.35, "declare the node lost after this long without heartbeat",
+                                    lo=0.05, lo_open=False)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The in-process simulated rig (backend `sim`)."""
+
+    seed: int = _f(1, "random seed of the sensor noise", lo=0)
+    noise: bool = _f(True, "add level-sensor noise and quantisation")
+
+
+@dataclass(frozen=True)
+class DaqConfig:
+    """Which DAQ backend to use and its options."""
+
+    backend: str = _f("sim", "DAQ backend", choices=("sim", "serial", "can"))
+    serial: SerialConfig = _sub(SerialConfig)
+    can: CanConfig = _sub(CanConfig)
+    sim: SimConfig = _sub(SimConfig)
+
+
+# ---------------------------------------------------------------------------------------------
+# Channels and calibration
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Counts <-> engineering units. Nominal values of the TankDAQ spec; commissioning refines them."""
+
+    level_zero_counts: list = _f([410.0, 410.0, 410.0, 410.0], "ADC counts at 0 cm, per tank",
+                                 lo=0, hi=4095, length=4)
+    level_span_counts: list = _f([3276.0, 3276.0, 3276.0, 3276.0],
+                                 "ADC counts for 30 cm (counts at 30 cm minus counts at 0 cm)",
+                                 lo=1, hi=4095, length=4)
+    pump_full_scale_v: list = _f([12.0, 12.0], "pump voltage at DAC 4095, per pump", lo=0.1,
+                                 hi=48, length=2)
+
+
+@dataclass(frozen=True)
+class ChannelConfig:
+    """Which tank is controlled and which pump manipulates it (1-based, as on the rig)."""
+
+    cv_tank: int = _f(2, "controlled level: tank number", lo=1, hi=4)
+    mv_pump: int = _f(2, "manipulated pump: pump number", lo=1, hi=2)
+    dist_pump: int = _f(1, "pump used as the input disturbance in evaluations", lo=1, hi=2)
+
+
+# ---------------------------------------------------------------------------------------------
+# Loop, operating point, safety
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The hard-timed control loop."""
+
+    period_s: float = _f(0.1, "sample time h in seconds", lo=0.0005, hi=10.0)
+    spin_us: float = _f(500.0, "sleep until this long before the deadline, then spin", lo=0, hi=5000)
+    priority: int = _f(80, "SCHED_FIFO priority when allowed (0 = do not ask)", lo=0, hi=99)
+    cpu: int = _f(-1, "pin the loop to this core when allowed (-1 = last core)", lo=-1)
+
+
+@dataclass(frozen=True)
+class OperatingPointConfig:
+    """The operating point the controller works around (deviation variables)."""
+
+    y0_cm: float = _f(15.0, "tank-2 level at the operating point, cm", lo=0.5, hi=28.0)
+    u0_v: float = _f(1.75, "pump-2 voltage at the start of the identification step, V", lo=0.0,
+                     hi=48.0)
+    step_v: float = _f(0.6, "identification step of pump 2, V (paper: 1.75 V -> 2.35 V)",
+                       lo=-12.0, hi=12.0)
+    settle_band_cm: float = _f(0.15, "steady state: level within this band of its mean ...",
+                               lo=0.0, lo_open=True)
+    settle_window_s: float = _f(30.0, "... over a window this long", lo=0.0, lo_open=True)
+    settle_timeout_s: float = _f(1800.0, "give up waiting for steady state after this long",
+                                 lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits the supervisor enforces every period."""
+
+    level_high_cm: list = _f([27.0, 27.0, 27.0, 27.0], "trip above this level, per tank", lo=0,
+                             hi=30, length=4)
+    level_low_cm: list = _f([-1.0, -1.0, -1.0, -1.0], "trip below this level, per tank", lo=-5,
+                            hi=30, length=4)
+    pump_max_v: list = _f([12.0, 12.0], "pump command limit, per pump", lo=0, hi=48, length=2)
+    pump_slew_v_per_s: float = _f(50.0, "pump command slew-rate limit", lo=0.0, lo_open=True)
+    sensor_min_counts: int = _f(100, "sensor counts below this are implausible (open wire)", lo=0,
+                                hi=4095)
+    sensor_max_counts: int = _f(4000, "sensor counts above this are implausible", lo=0, hi=4095)
+    max_rate_cm_per_s: float = _f(5.0, "a level changing faster than this is implausible",
+                                  lo=0.0, lo_open=True)
+    stuck_s: float = _f(0.0, "trip when a level reads exactly the same for this long (0 = off)",
+                        lo=0.0)
+    link_loss_periods: int = _f(3, "trip after this many consecutive failed exchanges", lo=1)
+    overrun_burst: int = _f(10, "trip after this many missed deadlines within 100 periods", lo=1)
+    action: str = _f("trip", "what a violated limit does", choices=("trip", "warn"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Controller, tuning, plant, recording
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """MUDE design settings."""
+
+    lam: float = _f(1.0, "normalised filter time constant lambda (Tf = lambda tau)", lo=0.0,
+                    lo_open=True)
+    mst: float = _f(2.0, "robustness target Mst for beta", lo=1.0, lo_open=True, hi=10.0)
+    beta_method: str = _f("exact", "how beta is found from Mst", choices=("exact", "correlation"))
+    u_min_v: float = _f(0.0, "actuator lower limit, V", lo=0.0)
+    u_max_v: float = _f(12.0, "actuator upper limit, V", lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class TuningConfig:
+    """The unattended identify -> IFT -> design -> evaluate session."""
+
+    iterations: int = _f(10, "IFT iterations", lo=0, hi=100)
+    method: str = _f("best", "IFT method", choices=("best", "paper"))
+    excitation_cm: float = _f(1.0, "amplitude of the IFT excitation r', in cm around y0", lo=0.0,
+                              lo_open=True, hi=10.0)
+    experiment_s: float = _f(300.0, "length of one IFT experiment", lo=1.0)
+    settle_s: float = _f(60.0, "settling time between experiments", lo=0.0)
+    max_step: float = _f(0.5, "largest relative change of k, T, tau per iteration", lo=0.0,
+                         lo_open=True, hi=10.0)
+    min_rs_margin: float = _f(0.0, "smallest robust-stability margin allowed on the rig "
+                              "(-inf = report only)", lo=-1e9)
+    retries: int = _f(2, "retries of an experiment after a transient fault", lo=0, hi=10)
+    disturbance_v: float = _f(1.0, "evaluation input disturbance on the disturbance pump, V",
+                              lo=-12.0, hi=12.0)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The simulated coupled-tanks plant (used by the sim backend and the simulated devices)."""
+
+    noise_cm: float = _f(0.05, "level-sensor noise std, cm", lo=0.0)
+    pipe_delay_s: float = _f(1.0, "transport delay from pump 2 to tank 2, s", lo=0.0)
+    initial_level_cm: list = _f([0.0, 0.0, 0.0, 0.0], "initial levels, cm", lo=0, hi=30,
+                                length=4)
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """Recording and live view."""
+
+    live: bool = _f(False, "stream to a Rerun viewer while running")
+    live_url: str = _f("", "connect to this Rerun gRPC URL instead of spawning a viewer")
+    live_rate_hz: float = _f(20.0, "decimate the live stream to this rate", lo=0.1, hi=1000)
+    flush_s: float = _f(1.0, "close an MCAP chunk at least this often (bounds crash loss)",
+                        lo=0.01, hi=60)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole rig configuration (rig.toml)."""
+
+    daq: DaqConfig = _sub(DaqConfig)
+    calibration: CalibrationConfig = _sub(CalibrationConfig)
+    channels: ChannelConfig = _sub(ChannelConfig)
+    loop: LoopConfig = _sub(LoopConfig)
+    operating_point: OperatingPointConfig = _sub(OperatingPointConfig)
+    safety: SafetyConfig = _sub(SafetyConfig)
+    controller: ControllerConfig = _sub(ControllerConfig)
+    tuning: TuningConfig = _sub(TuningConfig)
+    plant: PlantConfig = _sub(PlantConfig)
+    record: RecordConfig = _sub(RecordConfig)
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _is_section(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _describe_allowed(f: dataclasses.Field, tp: Any) -> str:
+    m = f.metadata
+    kind = {int: "an integer", float: "a number", str: "a string", bool: "true or false",
+            list: "a list"}.get(tp, str(tp))
+    if m.get("choices"):
+        return "one of " + ", ".join(repr(c) for c in m["choices"])
+    parts = [kind]
+    if m.get("length"):
+        parts = [f"a list of {m['length']} numbers"]
+    lo, hi = m.get("lo"), m.get("hi")
+    if lo is not None and hi is not None:
+        parts.append(f"{'>' if m.get('lo_open') else '>='} {lo} and <= {hi}")
+    elif lo is not None:
+        parts.append(f"{'>' if m.get('lo_open') else '>='} {lo}")
+    elif hi is not None:
+        parts.append(f"<= {hi}")
+    return " ".join(parts)
+
+
+def _check_scalar(key: str, value: Any, f: dataclasses.Field, tp: Any) -> Any:
+    m = f.metadata
+    allowed = _describe_allowed(f, tp)
+
+    def bad() -> ConfigError:
+        return ConfigError(f"config key {key}: got {value!r}; expected {allowed}")
+
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad()
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad()
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise bad()
+        value = float(value)
+    elif tp is str:
+        if not isinstance(value, str):
+            raise bad()
+    if m.get("choices") and value not in m["choices"]:
+        raise bad()
+    if tp in (int, float):
+        lo, hi = m.get("lo"), m.get("hi")
+        if value != value:  # NaN
+            raise bad()
+        if lo is not None and (value < lo or (m.get("lo_open") and value == lo)):
+            raise bad()
+        if hi is not None and value > hi:
+            raise bad()
+    return value
+
+
+def _check_list(key: str, value: Any, f: dataclasses.Field) -> list:
+    m = f.metadata
+    allowed = _describe_allowed(f, list)
+    if not isinstance(value, list) or (m.get("length") and len(value) != m["length"]):
+        raise ConfigError(f"config key {key}: got {value!r}; expected {allowed}")
+    out = []
+    for i, v in enumerate(value):
+        out.append(_check_scalar(f"{key}[{i}]", v, f, float))
+    return out
+
+
+def _build(cls: type, data: dict, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"config key {prefix.rstrip('.')}: got {data!r}; expected a table")
+    hints = _hints(cls)
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in names:
+            known = ", ".join(sorted(names))
+            raise ConfigError(f"config key {prefix}{k}: unknown key; allowed here: {known}")
+    kwargs = {}
+    for name, f in names.items():
+        if name not in data:
+            continue
+        tp = hints[name]
+        key = prefix + name
+        if _is_section(tp):
+            kwargs[name] = _build(tp, data[name], key + ".")
+        elif tp is list or typing.get_origin(tp) is list:
+            kwargs[name] = _check_list(key, data[name], f)
+        else:
+            kwargs[name] = _check_scalar(key, data[name], f, tp)
+    obj = cls(**kwargs)
+    return obj
+
+
+def _cross_checks(cfg: Config) -> None:
+    c = cfg.controller
+    if c.u_max_v <= c.u_min_v:
+        raise ConfigError(f"config key controller.u_max_v: got {c.u_max_v!r}; expected "
+                          f"> controller.u_min_v ({c.u_min_v})")
+    s = cfg.safety
+    if s.sensor_max_counts <= s.sensor_min_counts:
+        raise ConfigError(f"config key safety.sensor_max_counts: got {s.sensor_max_counts!r}; "
+                          f"expected > safety.sensor_min_counts ({s.sensor_min_counts})")
+
+
+def from_dict(data: dict) -> Config:
+    """Validate a nested dict (as parsed from TOML) into a Config."""
+    cfg = _build(Config, data, "")
+    _cross_checks(cfg)
+    return cfg
+
+
+def load(path: str | Path | None) -> Config:
+    """Load and validate a config file; None gives the defaults (the simulated rig)."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file {p}: not found") from None
+    except OSError as e:
+        raise ConfigError(f"config file {p}: cannot read ({e.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config file {p}: not valid TOML ({e})") from None
+    return from_dict(data)
+
+
+def to_dict(cfg: Any) -> dict:
+    """The config as a plain nested dict (for TOML/JSON output)."""
+    return dataclasses.asdict(cfg)
+
+
+def override(cfg: Config, dotted: dict[str, Any]) -> Config:
+    """Apply {"daq.serial.port": "/dev/x", ...} on top of cfg, validating each value.
+
+    Values may be strings from the command line ("--set loop.period_s=0.05"); they are parsed
+    as TOML values when they look like one, else taken as strings.
+    """
+    data = to_dict(cfg)
+    for key, value in dotted.items():
+        if isinstance(value, str):
+            value = parse_value(value)
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            if part not in node or not isinstance(node[part], dict):
+                raise ConfigError(f"config key {key}: unknown key")
+            node = node[part]
+        if parts[-1] not in node:
+            raise ConfigError(f"config key {key}: unknown key")
+        node[parts[-1]] = value
+    return from_dict(data)
+
+
+def parse_value(text: str) -> Any:
+    """Parse one command-line value as TOML if possible ("0.1", "[1,2]", "true"), else str."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, float) and v in (float("inf"), float("-inf")):
+        return "inf" if v > 0 else "-inf"
+    return repr(v)
+
+
+def dumps(cfg: Any, *, comments: bool = False) -> str:
+    """Write a Config (or section) as TOML; with comments, each key carries its documentation."""
+    lines: list[str] = []
+
+    def walk(obj: Any, prefix: str) -> None:
+        hints = _hints(type(obj))
+        scalars = [f for f in dataclasses.fields(obj) if not _is_section(hints[f.name])]
+        sections = [f for f in dataclasses.fields(obj) if _is_section(hints[f.name])]
+        if prefix and scalars:
+            if comments:
+                lines.append("")
+                lines.append(f"# {type(obj).__doc__.strip().splitlines()[0]}")
+            lines.append(f"[{prefix}]")
+        for f in scalars:
+            v = getattr(obj, f.name)
+            if comments:
+                lines.append(f"# {f.metadata['doc']}; {_describe_allowed(f, hints[f.name])}")
+            lines.append(f"{f.name} = {_toml_value(v)}")
+        for f in sections:
+            walk(getattr(obj, f.name), f"{prefix}.{f.name}" if prefix else f.name)
+
+    walk(cfg, "")
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def replace(cfg: Any, **changes: Any) -> Any:
+    """dataclasses.replace, re-exported for sections."""
+    return dataclasses.replace(cfg, **changes)
+
+
+__all__ = ["Config", "ConfigError", "load", "from_dict", "override", "dumps", "to_dict",
+           "parse_value", "replace"]

@@ -1,0 +1,194 @@
+"""The modified uncertainty and disturbance estimator (MUDE), paper Fig. 2, in discrete time.
+
+Pure stateful objects: no clocks, no I/O. All signals are deviation variables around the
+operating point except in `MudeController`, which adds the operating point and the actuator
+limits for the shell.
+
+    independent loop:  dhat = Gf Pn^-1 y - Gf e^{-tau s} u_m,   u = r' - dhat
+    full loop:         r' = Gc c - Q y,   Gc = Gm (Pn^-1 + Q e^{-tau s})
+
+Discretisation: see rig.discrete (ZOH blocks, ZOH-exact fractional delay, biproper blocks as
+ratios of ZOH lags), so a matched FOPDT plant reproduces the continuous design.
+
+Anti-windup: the estimator's model branch is fed u_m = sat(u), the input the plant actually
+receives, not the unlimited u. With the plant input known exactly, dhat stays the estimate of
+the real disturbance while the actuator saturates, so nothing integrates against the limit
+(the only integrating path of the loop runs through that branch: 1/(1 - Gf Dl)). This is the
+classic "model fed with the saturated input" scheme of IMC/DOB structures; it adds no tuning
+knob and leaves the linear behaviour untouched when the limits are not hit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from rig.discrete import DelayBuffer, DelayLine, Lag1, LagRatio
+
+
+@dataclass(frozen=True)
+class MudeDesign:
+    """Controller settings: nominal model theta = (k, T, tau), lambda, beta, Tm, sample time h."""
+
+    k: float
+    T: float
+    tau: float
+    beta: float
+    Tm: float
+    lam: float = 1.0
+    h: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("k", "T", "tau", "Tm", "lam", "h"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"MUDE design: {name} must be positive and finite, got {v}")
+        if not (self.beta >= 0 and math.isfinite(self.beta)):
+            raise ValueError(f"MUDE design: beta must be >= 0, got {self.beta}")
+
+    @property
+    def Tf(self) -> float:
+        return self.lam * self.tau
+
+    @property
+    def Q(self) -> float:
+        return self.beta / self.k
+
+    @property
+    def Ke(self) -> float:
+        return self.beta / self.T
+
+    @property
+    def rho(self) -> float:
+        return self.tau / (self.T + self.tau)
+
+    @property
+    def theta(self) -> tuple[float, float, float]:
+        return (self.k, self.T, self.tau)
+
+
+class IndependentMude:
+    """The inner loop alone (used by the IFT experiments): step(y, r') -> u.
+
+    Internals after each step: r_prime, dhat, u (unlimited), u_sat (what the model branch
+    was fed), u_delayed (Dl u_sat, the model's delayed input).
+    """
+
+    def __init__(self, design: MudeDesign, *, u_min: float = -math.inf,
+                 u_max: float = math.inf, antiwindup: bool = True):
+        self.design = design
+        d = design
+        self.line = DelayLine.for_model(d.tau, d.T, d.h)
+        self.u_min, self.u_max, self.antiwindup = u_min, u_max, antiwindup
+        self._c1 = LagRatio(T_num=d.T, T_den=d.Tf, h=d.h, gain=1.0 / d.k)  # Gf Pn^-1
+        self._gf = Lag1(d.Tf, d.h)  # Gf
+        self._dl = DelayBuffer(self.line)  # e^{-tau s}
+        self.r_prime = self.dhat = self.u = self.u_sat = self.u_delayed = 0.0
+
+    def reset(self, y: float = 0.0, u: float = 0.0) -> None:
+        """Steady state with output y and input u (bumpless start): dhat = y/k - u."""
+        self._c1.reset(y)
+        self._dl.reset(u)
+        self._gf.reset(u)
+        self.u = self.u_sat = self.u_delayed = u
+        self.dhat = y / self.design.k - u
+        self.r_prime = u + self.dhat
+
+    def step(self, y: float, r_prime: float) -> float:
+        # ZOH(Gf) is strictly proper: its output now needs Dl u_sat of the previous sample,
+        # which is only known once the previous u was computed (hence advance(), not step()).
+        self.dhat = self._c1.step(y) - self._gf.advance(self.u_delayed)
+        u = r_prime - self.dhat
+        self.r_prime = r_prime
+        self.u = u
+        if self.antiwindup:
+            self.u_sat = self.u_min if u < self.u_min else self.u_max if u > self.u_max else u
+        else:
+            self.u_sat = u
+        self.u_delayed = self._dl.step(self.u_sat)  # Dl u_sat at this sample
+        return u
+
+
+class FullMude:
+    """Independent loop plus the two-degree-of-freedom outer part: step(y, c) -> u."""
+
+    def __init__(self, design: MudeDesign, *, u_min: float = -math.inf,
+                 u_max: float = math.inf, antiwindup: bool = True):
+        d = design
+        self.design = design
+        self.inner = IndependentMude(design, u_min=u_min, u_max=u_max, antiwindup=antiwindup)
+        self._gm_pn = LagRatio(T_num=d.T, T_den=d.Tm, h=d.h, gain=1.0 / d.k)  # Gm Pn^-1
+        self._gm = Lag1(d.Tm, d.h)  # Gm
+        self._dl_c = DelayBuffer(self.inner.line)  # e^{-tau s} on the set-point path
+
+    def reset(self, y: float = 0.0, u: float = 0.0, c: float | None = None) -> None:
+        """Steady state at output y, input u and set-point c (default c = y)."""
+        c = y if c is None else c
+        self.inner.reset(y, u)
+        self._gm_pn.reset(c)
+        self._dl_c.reset(c)
+        self._gm.reset(c)
+
+    def step(self, y: float, c: float) -> float:
+        gc = self._gm_pn.step(c) + self.design.Q * self._gm.step(self._dl_c.step(c))
+        return self.inner.step(y, gc - self.design.Q * y)
+
+    # inspectable internals
+    @property
+    def r_prime(self) -> float:
+        return self.inner.r_prime
+
+    @property
+    def dhat(self) -> float:
+        return self.inner.dhat
+
+    @property
+    def u_delayed(self) -> float:
+        return self.inner.u_delayed
+
+
+class MudeController:
+    """MUDE in absolute units for the shell: operating point (u0, y0) and actuator limits.
+
+    step(y, setpoint) -> u takes and returns absolute values (cm, V) and returns the command
+    already limited to [u_min, u_max]. `independent=True` gives the inner loop alone, with the
+    reference then being r' (absolute: r' = u0 + deviation).
+    """
+
+    def __init__(self, design: MudeDesign, *, u0: float, y0: float, u_min: float = 0.0,
+                 u_max: float = math.inf, independent: bool = False, antiwindup: bool = True):
+        self.u0, self.y0 = u0, y0
+        self.u_min, self.u_max = u_min, u_max
+        cls = IndependentMude if independent else FullMude
+        self.core = cls(design, u_min=u_min - u0, u_max=u_max - u0, antiwindup=antiwindup)
+        self.independent = independent
+
+    @property
+    def design(self) -> MudeDesign:
+        return self.core.design
+
+    def reset(self, y: float, u: float, setpoint: float | None = None) -> None:
+        """Bumpless start at the measured y with the actuator at u."""
+        if self.independent:
+            self.core.reset(y - self.y0, u - self.u0)
+        else:
+            self.core.reset(y - self.y0, u - self.u0,
+                            None if setpoint is None else setpoint - self.y0)
+
+    def step(self, y: float, reference: float) -> float:
+        ref = reference - (self.u0 if self.independent else self.y0)
+        u = self.core.step(y - self.y0, ref) + self.u0
+        return self.u_min if u < self.u_min else self.u_max if u > self.u_max else u
+
+    @property
+    def r_prime(self) -> float:
+        return self.core.r_prime
+
+    @property
+    def dhat(self) -> float:
+        return self.core.dhat
+
+    @property
+    def u_unlimited(self) -> float:
+        c = self.core.inner if isinstance(self.core, FullMude) else self.core
+        return c.u + self.u0

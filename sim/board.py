@@ -1,0 +1,246 @@
+"""The TankDAQ board's behaviour, shared by every simulated device.
+
+The serial device (sim.serial_device), the CAN node (sim.can_node) and the in-process sim
+backend (drivers.sim) are protocol front-ends to this one object, so the watchdog, the
+latching rules, the float-switch interlock, calibration and fault injection behave the same
+whatever the wire.
+
+Timing modes:
+- lock-step (`lockstep_period_s` set): the plant advances exactly one period per exchange;
+  deterministic and as fast as the host can go.
+- free-running (`lockstep_period_s=None`): the plant follows the clock (wall time by default).
+
+The watchdog always runs on the board's clock (wall time for devices), so a host that dies
+gets its pumps zeroed in either mode; a front-end thread calls `poll()` to notice it.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+WDT_TRIPPED = 0x01
+ESTOP = 0x02
+HIGH_LEVEL = 0x04
+ADC_FAULT = 0x08
+OUTPUT_CLAMPED = 0x10
+
+DAC_MAX = 4095
+ADC_MAX = 4095
+TANK_HEIGHT_CM = 30.0
+FLOAT_SWITCH_CM = 28.0
+# An ADC reading outside this range is outside the sensor's electrical range.
+ADC_FAULT_LOW = 50
+ADC_FAULT_HIGH = 4045
+
+
+class Plant(Protocol):
+    """What the board needs of a plant (sim.tanks.CoupledTanks is the real one)."""
+
+    def step(self, dt: float, pumps_v: tuple[float, float]) -> None:
+        """Advance by dt seconds with these pump voltages held constant."""
+
+    def levels_cm(self) -> tuple[float, float, float, float]:
+        """True levels of tanks 1..4, cm."""
+
+
+@dataclass
+class Faults:
+    """Injectable faults. Tests and `rig simdevice` set these while the device runs."""
+
+    stuck: dict[int, int] = field(default_factory=dict)  # channel -> counts it reads forever
+    open_wire: set[int] = field(default_factory=set)  # channel reads 0 counts -> ADC_FAULT
+    float_switch: bool = False  # force a float switch up
+    # Wire-level faults, used by the protocol front-ends:
+    corrupt_prob: float = 0.0  # probability of corrupting one byte of an answer
+    drop_prob: float = 0.0  # probability of not answering a request
+    late_s: float = 0.0  # answer this much later than usual
+    unplugged: bool = False  # the device is gone (pty closed / node off the bus)
+
+
+@dataclass(frozen=True)
+class BoardIdentity:
+    fw_version: int = 0x0102
+    device_id: int = 0x7A2C0001
+    n_ai: int = 4
+    n_ao: int = 2
+    adc_bits: int = 12
+    dac_bits: int = 12
+    min_period_us: int = 1000
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """Nominal calibration of the spec, with the board's own small deviations."""
+
+    zero_counts: tuple[float, ...] = (410.0, 410.0, 410.0, 410.0)
+    span_counts: tuple[float, ...] = (3276.0, 3276.0, 3276.0, 3276.0)
+    noise_cm: float = 0.05
+    pump_full_scale_v: tuple[float, float] = (12.0, 12.0)
+
+
+class TankDAQBoard:
+    """The board: 4 ADC channels, 2 DAC channels, status, watchdog, interlocks."""
+
+    def __init__(self, plant: Plant, *, lockstep_period_s: float | None = None,
+                 clock: Callable[[], float] = time.monotonic, seed: int = 1,
+                 sensor: SensorModel | None = None, identity: BoardIdentity | None = None):
+        self.plant = plant
+        self.lockstep_period_s = lockstep_period_s
+        self.clock = clock
+        self.sensor = sensor or SensorModel()
+        self.identity = identity or BoardIdentity()
+        self.faults = Faults()
+        self._rng = random.Random(seed)
+        self._lock = threading.RLock()  # front-end thread and poll thread
+        self._t0 = clock()
+        self._t_plant = self._t0  # free-running: wall time the plant has reached
+        self._device_time_s = 0.0  # the board's own clock (lock-step: simulated time)
+        self.ao = [0, 0]  # commanded DAC counts
+        self.applied = [0, 0]
+        self.latched = 0  # WDT_TRIPPED | ESTOP
+        self.watchdog_ms = 0
+        self._last_valid = self._t0
+        self.wdt_trips = 0
+        self.rx_crc_errors = 0
+        self.exchanges = 0
+
+    # ------------------------------------------------------------------ requests (spec verbs)
+    def hello(self) -> BoardIdentity:
+        self.valid_request()
+        return self.identity
+
+    def exchange(self, ao: list[int] | tuple[int, ...]) -> tuple[int, list[int], int, list[int]]:
+        """EXCHANGE: sample the sensors, set the outputs. Returns (t_us, ai, status, applied).
+
+        Raises ValueError for a DAC value over 4095 (the front-end NACKs 4, nothing changes).
+        """
+        if len(ao) != 2 or any((not 0 <= v <= DAC_MAX) for v in ao):
+            raise ValueError("DAC value out of range")
+        with self._lock:
+            self.valid_request()
+            self._advance_to_now()
+            ai = self._sample()
+            self.ao = [int(ao[0]), int(ao[1])]
+            self._apply()
+            status = self.status()
+            t_us = int(self._device_time_s * 1e6) & 0xFFFFFFFF
+            applied = list(self.applied)
+            self.exchanges += 1
+            if self.lockstep_period_s is not None:
+                self._step_plant(self.lockstep_period_s)
+            return t_us, ai, status, applied
+
+    def set_watchdog(self, timeout_ms: int) -> None:
+        if not 0 <= timeout_ms <= 0xFFFF:
+            raise ValueError("watchdog timeout out of range")
+        with self._lock:
+            self.valid_request()
+            self.watchdog_ms = int(timeout_ms)
+
+    def estop(self) -> int:
+        with self._lock:
+            self.valid_request()
+            self.latched |= ESTOP
+            self._apply()
+            return self.status()
+
+    def clear_faults(self) -> int:
+        with self._lock:
+            self.valid_request()
+            self.latched = 0
+            self._apply()
+            return self.status()
+
+    def read_status(self) -> tuple[int, int, int, int]:
+        with self._lock:
+            self.valid_request()
+            uptime_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
+            return self.status(), uptime_ms, self.rx_crc_errors & 0xFFFF, self.wdt_trips & 0xFFFF
+
+    def crc_error(self) -> None:
+        """A front-end received a frame with a bad CRC (not a valid request)."""
+        with self._lock:
+            self.rx_crc_errors += 1
+
+    # ------------------------------------------------------------------ the board's own logic
+    def valid_request(self) -> None:
+        """Any valid request feeds the watchdog (checked first: a late one still trips)."""
+        with self._lock:
+            self.poll()
+            self._last_valid = self.clock()
+
+    def poll(self) -> None:
+        """Check the watchdog and the interlocks; called by requests and by a device thread."""
+        with self._lock:
+            now = self.clock()
+            if (self.watchdog_ms and not self.latched & WDT_TRIPPED
+                    and now - self._last_valid > self.watchdog_ms / 1000.0):
+                self.latched |= WDT_TRIPPED
+                self.wdt_trips += 1
+            if self.lockstep_period_s is None:
+                self._advance_to_now()
+            self._apply()
+
+    def status(self) -> int:
+        s = self.latched
+        if self._float_switch_up():
+            s |= HIGH_LEVEL
+        if self._adc_fault():
+            s |= ADC_FAULT
+        if self.applied != self.ao:
+            s |= OUTPUT_CLAMPED
+        return s
+
+    def pumps_applied_v(self) -> tuple[float, float]:
+        fs = self.sensor.pump_full_scale_v
+        return (self.applied[0] * fs[0] / DAC_MAX, self.applied[1] * fs[1] / DAC_MAX)
+
+    def _float_switch_up(self) -> bool:
+        return self.faults.float_switch or any(
+            lv >= FLOAT_SWITCH_CM for lv in self.plant.levels_cm())
+
+    def _adc_fault(self) -> bool:
+        return bool(self.faults.open_wire) or any(
+            not ADC_FAULT_LOW <= c <= ADC_FAULT_HIGH for c in self.faults.stuck.values())
+
+    def _apply(self) -> None:
+        if self.latched & (WDT_TRIPPED | ESTOP) or self._float_switch_up():
+            self.applied = [0, 0]
+        else:
+            self.applied = list(self.ao)
+
+    def _sample(self) -> list[int]:
+        s = self.sensor
+        out = []
+        for i, lv in enumerate(self.plant.levels_cm()):
+            if i in self.faults.open_wire:
+                out.append(0)
+                continue
+            if i in self.faults.stuck:
+                out.append(int(self.faults.stuck[i]))
+                continue
+            if s.noise_cm > 0:
+                lv += self._rng.gauss(0.0, s.noise_cm)
+            c = s.zero_counts[i] + lv * s.span_counts[i] / TANK_HEIGHT_CM
+            out.append(min(ADC_MAX, max(0, int(math.floor(c + 0.5)))))
+        return out
+
+    def _step_plant(self, dt: float) -> None:
+        self.plant.step(dt, self.pumps_applied_v())
+        self._device_time_s += dt
+        self._apply()  # a float switch that just came up zeroes the pumps at once
+
+    def _advance_to_now(self) -> None:
+        if self.lockstep_period_s is not None:
+            return
+        now = self.clock()
+        dt = now - self._t_plant
+        if dt > 0:
+            self._t_plant = now
+            self._step_plant(dt)

@@ -153,6 +153,12 @@ class DAQ(abc.ABC):
         self._events: collections.deque[LinkEvent] = collections.deque(maxlen=10000)
         self._is_open = False
 
+    @classmethod
+    def from_config(cls, cfg: Any, *, realtime: bool = False) -> DAQ:
+        """Build the backend from a rig.config.Config. `realtime=False` asks a simulated
+        backend for lock-step virtual time; hardware backends ignore it."""
+        raise NotImplementedError(f"{cls.__name__} cannot be built from a config")
+
     # -- lifecycle
     @abc.abstractmethod
     def open(self) -> DeviceInfo:
@@ -238,3 +244,8 @@ def backend_class(name: str) -> type[DAQ]:
 def open_daq(name: str, **options: Any) -> DAQ:
     """Create (not yet open) the backend `name` with its options."""
     return backend_class(name)(**options)
+
+
+def daq_from_config(cfg: Any, *, realtime: bool = False) -> DAQ:
+    """Create (not yet open) the backend the config names (cfg.daq.backend)."""
+    return backend_class(cfg.daq.backend).from_config(cfg, realtime=realtime)

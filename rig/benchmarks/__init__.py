@@ -1,0 +1,1 @@
+"""Benchmarks behind `rig bench NAME` (each prints figures; none is a pass/fail test)."""

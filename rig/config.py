@@ -439,10 +439,25 @@ def dumps(cfg: Any, *, comments: bool = False) -> str:
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
+EXAMPLE_HEADER = """\
+# rig.toml: the tankrig configuration (this file lists every key with its default).
+# Copy it to rig.toml (read from the current directory) or pass --config PATH.
+# Without any file, the defaults describe the simulated coupled-tanks rig.
+# Command-line options override it: --backend/--port/... and --set KEY=VALUE.
+
+"""
+
+
+def example_text() -> str:
+    """The commented example config shipped as rig.example.toml (regenerate when keys change:
+    python -c "import rig.config as c; open('rig.example.toml','w').write(c.example_text())")."""
+    return EXAMPLE_HEADER + dumps(Config(), comments=True)
+
+
 def replace(cfg: Any, **changes: Any) -> Any:
     """dataclasses.replace, re-exported for sections."""
     return dataclasses.replace(cfg, **changes)
 
 
 __all__ = ["Config", "ConfigError", "load", "from_dict", "override", "dumps", "to_dict",
-           "parse_value", "replace"]
+           "parse_value", "replace", "example_text"]

@@ -151,6 +151,8 @@ class SafetyConfig:
     sensor_max_counts: int = _f(4000, "sensor counts above this are implausible", lo=0, hi=4095)
     max_rate_cm_per_s: float = _f(5.0, "a level changing faster than this is implausible",
                                   lo=0.0, lo_open=True)
+    rate_margin_cm: float = _f(1.0, "level steps up to this size are never implausible "
+                               "(sensor noise)", lo=0.0)
     stuck_s: float = _f(0.0, "trip when a level reads exactly the same for this long (0 = off)",
                         lo=0.0)
     link_loss_periods: int = _f(3, "trip after this many consecutive failed exchanges", lo=1)

@@ -25,7 +25,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
+
+
+def _lfilter(b, a, x):
+    # scipy.signal costs ~0.8 s to import: only the batch paths pay for it, not start-up.
+    from scipy.signal import lfilter
+
+    return lfilter(b, a, x)
 
 
 def pole(T: float, h: float) -> float:
@@ -80,7 +86,7 @@ class DelayLine:
 def lag(x: np.ndarray, T: float, h: float, gain: float = 1.0) -> np.ndarray:
     """Batch ZOH(gain/(T s + 1)) applied to x (strictly proper: one-sample delay)."""
     a = pole(T, h)
-    return lfilter([0.0, gain * (1.0 - a)], [1.0, -a], np.asarray(x, dtype=float))
+    return _lfilter([0.0, gain * (1.0 - a)], [1.0, -a], np.asarray(x, dtype=float))
 
 
 def lag_ratio(x: np.ndarray, T_num: float, T_den: float, h: float, gain: float = 1.0
@@ -91,7 +97,7 @@ def lag_ratio(x: np.ndarray, T_num: float, T_den: float, h: float, gain: float =
     """
     an, ad = pole(T_num, h), pole(T_den, h)
     g = gain * (1.0 - ad) / (1.0 - an) if an < 1.0 else gain
-    return lfilter([g, -g * an], [1.0, -ad], np.asarray(x, dtype=float))
+    return _lfilter([g, -g * an], [1.0, -ad], np.asarray(x, dtype=float))
 
 
 def fopdt_response(u: np.ndarray, k: float, T: float, tau: float, h: float) -> np.ndarray:

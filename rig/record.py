@@ -1,0 +1,265 @@
+"""Record a run to MCAP (and stream it live to Rerun) without slowing the control loop.
+
+The control thread only copies each period's row into a shared-memory ring
+(`Recorder.push`, about a microsecond: one struct.pack_into). A separate recorder process
+(rig.record_worker) reads the ring, encodes rig.Sample protobuf messages, writes the MCAP
+file and feeds the live Rerun view. Bulk work in the loop's own process would take the GIL
+for milliseconds (MEASURED.md); in another process it costs the loop nothing.
+
+Usage (the loop, issue 6; the sequencer, issue 7):
+
+    with Recorder.start(session.dir, "run", cfg=cfg, device=daq.describe(),
+                        live=cfg.record.live, live_url=cfg.record.live_url,
+                        config_text=text) as rec:        # writes session.dir/run.mcap
+        rec.event("step", "identification step", t_s=0.0, step=1)
+        for each period:
+            rec.push(row)                 # list of floats ordered as rig.sample.SAMPLE_FIELDS
+        rec.ift_iteration(3, theta, cost, gradient, step, method="best")
+    rec.dropped()                         # rows the ring had no room for (never blocks)
+
+Topics: /rig/sample (rig.Sample, one per period, log_time = the row's wall_ns),
+/rig/event (rig.Event), /ift/iteration (rig.IftIteration); schemas in rig/proto/rig.proto.
+MCAP metadata: "rig.config" (the resolved config as TOML), "rig.software" (versions),
+"rig.device" (the DAQ's description), "rig.run" (name, fields, period), and at a clean
+close "rig.summary" (counts, dropped rows). The config file is attached ("config.toml").
+
+A chunk is closed at least every cfg.record.flush_s seconds, so if the process is killed
+the file is readable up to at most that long before (rig.reader.load reads such files).
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from rig.errors import RigError
+from rig.ring import SampleRing
+from rig.sample import N_FIELDS, SAMPLE_FIELDS
+
+APPLICATION_ID = "tankrig"  # Rerun application id: the blueprint applies only when ids match
+RING_ROWS = 1 << 16  # 65 s at 1 kHz, 109 min at 10 Hz: the worker has a lot of slack
+_MAX_PENDING = 4 << 20  # bytes of events waiting for the pipe before new ones are dropped
+
+
+def software_versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for dist in ("tankrig", "numpy", "scipy", "mcap", "protobuf", "rerun-sdk", "pyserial",
+                 "python-can"):
+        try:
+            out[dist] = version(dist)
+        except PackageNotFoundError:
+            out[dist] = "absent"
+    return out
+
+
+def _device_dict(device: Any) -> dict:
+    if device is None:
+        return {}
+    if isinstance(device, dict):
+        return dict(device)
+    if hasattr(device, "as_dict"):
+        return device.as_dict()
+    raise TypeError(f"device must be a DeviceInfo or a dict, not {type(device).__name__}")
+
+
+class Recorder:
+    """Implements rig.sink.SampleSink. Create with Recorder.start(...)."""
+
+    def __init__(self) -> None:  # use start()
+        self.path: Path | None = None
+        self._ring: SampleRing | None = None
+        self._proc: subprocess.Popen | None = None
+        self._pending = bytearray()
+        self._events_dropped = 0
+        self._closed = False
+        self.summary: dict = {}
+
+    # ------------------------------------------------------------------ life cycle
+    @classmethod
+    def start(cls, session_dir: str | Path, name: str = "run", *, cfg, device: Any = None,
+              live: bool = False, live_url: str = "", config_text: str | None = None,
+              ring_rows: int = RING_ROWS) -> Recorder:
+        """Start the recorder process writing session_dir/<name>.mcap; returns at once."""
+        from rig import __version__
+        from rig import config as configmod
+
+        d = Path(session_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        path = d / f"{name}.mcap"
+        self = cls()
+        self.path = path
+        resolved = configmod.dumps(cfg)
+        attachments = [{"name": "config.toml", "media_type": "application/toml",
+                        "text": config_text if config_text is not None else resolved}]
+        spec = {
+            "path": str(path),
+            "flush_s": cfg.record.flush_s,
+            "live": bool(live or live_url),
+            "live_url": live_url or "",
+            "live_rate_hz": cfg.record.live_rate_hz,
+            "application_id": APPLICATION_ID,
+            "recording_name": f"{d.name}/{name}",
+            "library": f"tankrig {__version__}",
+            "metadata": {
+                "rig.config": {"toml": resolved},
+                "rig.software": software_versions(),
+                "rig.device": {k: json.dumps(v) if not isinstance(v, str) else v
+                               for k, v in _device_dict(device).items()},
+                "rig.run": {"name": name, "session": d.name, "fields": ",".join(SAMPLE_FIELDS),
+                            "period_s": cfg.loop.period_s,
+                            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                            "config_source": "file" if config_text is not None else "resolved"},
+            },
+            "attachments": attachments,
+        }
+        self._ring = SampleRing(N_FIELDS, ring_rows)
+        spec["shm"] = self._ring.name
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "rig.record_worker"], stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE, close_fds=True)
+        except OSError as e:
+            self._ring.close()
+            raise RigError(f"cannot start the recorder process: {e}") from None
+        # the spec goes in blocking mode; afterwards the pipe is non-blocking (never block)
+        self._proc.stdin.write(json.dumps(spec).encode() + b"\n")
+        self._proc.stdin.flush()
+        self._fd = self._proc.stdin.fileno()
+        fl = fcntl.fcntl(self._fd, fcntl.F_GETFL)
+        fcntl.fcntl(self._fd, fcntl.F_SETFL, fl | os.O_NONBLOCK)
+        self.push = self._ring.push  # the hot path: no extra Python frame per call
+        return self
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def pid(self) -> int | None:
+        """PID of the recorder process (tests kill it)."""
+        return self._proc.pid if self._proc else None
+
+    # ------------------------------------------------------------------ control-thread API
+    def push(self, row: Sequence[float]) -> None:
+        """Copy one row (floats ordered as SAMPLE_FIELDS) into the ring; never blocks.
+
+        Replaced on the instance by the ring's own push while recording; after close() rows
+        are counted as dropped.
+        """
+        if self._ring is not None:
+            self._ring._dropped += 1
+
+    def event(self, kind: str, message: str, t_s: float, **data: Any) -> None:
+        """Record an event (plan step, fault, trip, operator action). Never blocks."""
+        self._send({"op": "event", "kind": kind, "message": message, "t_s": float(t_s),
+                    "wall_ns": time.time_ns(), "data": data})
+
+    def ift_iteration(self, iteration: int, theta: Sequence[float], cost: float,
+                      gradient: Sequence[float], step: Sequence[float], **extra: Any) -> None:
+        """Record one IFT iteration (method=... goes into its own field). Never blocks."""
+        method = str(extra.pop("method", ""))
+        self._send({"op": "ift", "iteration": int(iteration),
+                    "theta": [float(x) for x in theta], "cost": float(cost),
+                    "gradient": [float(x) for x in gradient], "step": [float(x) for x in step],
+                    "method": method, "wall_ns": time.time_ns(), "extra": extra})
+
+    def dropped(self) -> int:
+        """Rows not recorded because the ring was full (plus events the pipe had no room for)."""
+        return (self._ring.dropped() if self._ring else 0) + self._events_dropped
+
+    # ------------------------------------------------------------------ plumbing
+    def _send(self, msg: dict) -> None:
+        if self._closed:
+            self._events_dropped += 1
+            return
+        line = json.dumps(msg, default=_jsonable).encode() + b"\n"
+        if len(self._pending) + len(line) > _MAX_PENDING:
+            self._events_dropped += 1
+            return
+        self._pending += line
+        self._drain_pending()
+
+    def _drain_pending(self) -> None:
+        while self._pending:
+            try:
+                n = os.write(self._fd, self._pending)
+            except BlockingIOError:
+                return  # the pipe is full: try again on the next event or at close
+            except OSError as e:
+                if e.errno == errno.EPIPE:  # the recorder process is gone
+                    self._events_dropped += self._pending.count(b"\n")
+                    self._pending.clear()
+                    return
+                raise
+            del self._pending[:n]
+
+    def close(self, timeout: float = 60.0) -> dict:
+        """Drain the ring and the events, finish the file, stop the process. Idempotent.
+
+        Returns the recorder's summary (samples, events, ift_iterations, dropped)."""
+        if self._closed:
+            return self.summary
+        self._closed = True
+        proc, ring = self._proc, self._ring
+        self.__dict__.pop("push", None)  # further pushes count as dropped
+        if proc is not None:
+            fl = fcntl.fcntl(self._fd, fcntl.F_GETFL)
+            try:
+                fcntl.fcntl(self._fd, fcntl.F_SETFL, fl & ~os.O_NONBLOCK)
+                self._pending += b'{"op": "close"}\n'
+                os.write(self._fd, bytes(self._pending))
+                self._pending.clear()
+            except OSError:  # the recorder process is gone: it cannot be told anything
+                pass
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
+            proc.stdin = None  # communicate() must not touch it again
+            try:
+                out, _ = proc.communicate(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, _ = proc.communicate()
+            lines = [ln for ln in (out or b"").decode().splitlines() if ln.startswith("{")]
+            if lines:
+                self.summary = json.loads(lines[-1])
+            self.summary["returncode"] = proc.returncode
+        if ring is not None:
+            self.summary.setdefault("dropped", ring.dropped())
+            self.summary["pushed"] = ring.written
+            ring.close()
+        return self.summary
+
+
+def _jsonable(o: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, "as_dict"):
+        return o.as_dict()
+    return str(o)
+
+
+__all__ = ["Recorder", "APPLICATION_ID", "software_versions"]

@@ -1,0 +1,148 @@
+"""A single-producer single-consumer ring of fixed-size float rows in shared memory.
+
+The control thread writes (SampleRing.push: one struct.pack_into into a preallocated slot,
+then the write counter); the recorder process reads (RingReader.take: a numpy copy of every
+row written since the last call, then the read counter). Nobody waits for anybody: when the
+ring is full the producer drops the row and counts it.
+
+Layout: a 64-byte header of little-endian uint64 counters, then `capacity` slots of
+`n_fields` doubles.
+
+    [0]  write count   (producer only)      [16] dropped rows (producer only)
+    [8]  read count    (consumer only)      [24] n_fields, [32] capacity
+
+Ordering: the producer writes the slot before the counter and the consumer reads the counter
+before the slot. That is enough on x86 (stores are not reordered with stores); CPython gives
+no fence, so on weakly ordered CPUs (ARM) a row could in principle be read half-written.
+"""
+
+from __future__ import annotations
+
+import struct
+from multiprocessing import shared_memory
+
+import numpy as np
+
+HEADER = 64
+_U64 = struct.Struct("<Q")
+_W, _R, _DROPPED, _NF, _CAP = 0, 8, 16, 24, 32
+
+
+def _attach(name: str) -> shared_memory.SharedMemory:
+    """Attach to an existing segment without registering it with this process's
+    resource tracker (Python < 3.13 would otherwise unlink the producer's segment when this
+    process exits, and start a tracker process for nothing)."""
+    from multiprocessing import resource_tracker
+
+    register = resource_tracker.register
+    resource_tracker.register = lambda *a, **k: None  # type: ignore[assignment]
+    try:
+        return shared_memory.SharedMemory(name=name)
+    finally:
+        resource_tracker.register = register  # type: ignore[assignment]
+
+
+class SampleRing:
+    """Producer side. Owns (creates and unlinks) the shared-memory segment."""
+
+    def __init__(self, n_fields: int, capacity: int = 1 << 16) -> None:
+        if capacity & (capacity - 1):
+            raise ValueError("capacity must be a power of two")
+        self.n_fields = n_fields
+        self.capacity = capacity
+        self._row_bytes = 8 * n_fields
+        self._shm = shared_memory.SharedMemory(create=True,
+                                               size=HEADER + capacity * self._row_bytes)
+        self.name = self._shm.name
+        self._buf = self._shm.buf
+        for off in (_W, _R, _DROPPED):
+            _U64.pack_into(self._buf, off, 0)
+        _U64.pack_into(self._buf, _NF, n_fields)
+        _U64.pack_into(self._buf, _CAP, capacity)
+        self._pack_row = struct.Struct("<" + "d" * n_fields).pack_into
+        self._pack_u64 = _U64.pack_into
+        self._mask = capacity - 1
+        self._w = 0
+        self._r_seen = 0  # last read count seen: look at shared memory only when it seems full
+        self._dropped = 0
+
+    def push(self, row: list[float]) -> bool:
+        """Copy one row into the ring; False (and counted) when the ring is full."""
+        w = self._w
+        if w - self._r_seen >= self.capacity:
+            self._r_seen = _U64.unpack_from(self._buf, _R)[0]
+            if w - self._r_seen >= self.capacity:
+                self._dropped += 1
+                self._pack_u64(self._buf, _DROPPED, self._dropped)
+                return False
+        self._pack_row(self._buf, HEADER + (w & self._mask) * self._row_bytes, *row)
+        self._w = w = w + 1
+        self._pack_u64(self._buf, _W, w)
+        return True
+
+    @property
+    def written(self) -> int:
+        return self._w
+
+    def dropped(self) -> int:
+        return self._dropped
+
+    def pending(self) -> int:
+        """Rows written but not yet taken by the consumer."""
+        return self._w - _U64.unpack_from(self._buf, _R)[0]
+
+    def close(self) -> None:
+        """Release and unlink the segment (the consumer keeps its own mapping until it closes)."""
+        if self._shm is None:
+            return
+        self._buf.release()
+        self._buf = None
+        self._shm.close()
+        try:
+            self._shm.unlink()
+        except FileNotFoundError:
+            pass
+        self._shm = None
+
+
+class RingReader:
+    """Consumer side (the recorder process)."""
+
+    def __init__(self, name: str) -> None:
+        self._shm = _attach(name)
+        buf = self._shm.buf
+        self.n_fields = _U64.unpack_from(buf, _NF)[0]
+        self.capacity = _U64.unpack_from(buf, _CAP)[0]
+        self._rows = np.ndarray((self.capacity, self.n_fields), dtype="<f8", buffer=buf,
+                                offset=HEADER)
+        self._r = _U64.unpack_from(buf, _R)[0]
+
+    def write_count(self) -> int:
+        return _U64.unpack_from(self._shm.buf, _W)[0]
+
+    def dropped(self) -> int:
+        return _U64.unpack_from(self._shm.buf, _DROPPED)[0]
+
+    def take(self, max_rows: int | None = None) -> np.ndarray:
+        """A copy of the rows written since the last take (oldest first), at most max_rows."""
+        w = self.write_count()
+        n = w - self._r
+        if max_rows is not None:
+            n = min(n, max_rows)
+        if n <= 0:
+            return np.empty((0, self.n_fields))
+        start = self._r % self.capacity
+        end = start + n
+        if end <= self.capacity:
+            block = self._rows[start:end].copy()
+        else:
+            block = np.concatenate([self._rows[start:], self._rows[: end - self.capacity]])
+        self._r += n
+        _U64.pack_into(self._shm.buf, _R, self._r)
+        return block
+
+    def close(self) -> None:
+        if self._shm is not None:
+            del self._rows
+            self._shm.close()
+            self._shm = None

@@ -48,3 +48,119 @@ class HoldPumps:
 
     def step(self, t_s: float, reading: Reading) -> Command:
         return Command(self.pumps_v)
+
+
+# ---------------------------------------------------------------------------------------------
+# Profiles and the closed-loop MUDE policy
+
+
+class Profile:
+    """A piecewise-constant signal of time: "0:15,100:18,700:15" (time s : value).
+
+    The value at t is that of the last breakpoint at or before t (the first one before it).
+    """
+
+    __slots__ = ("times", "values", "_i")
+
+    def __init__(self, points: list[tuple[float, float]]):
+        if not points:
+            raise ValueError("a profile needs at least one time:value point")
+        pts = sorted((float(t), float(v)) for t, v in points)
+        for (t1, _), (t2, _) in zip(pts, pts[1:], strict=False):
+            if t1 == t2:
+                raise ValueError(f"profile has two values at t = {t1:g} s")
+        if any(not (math.isfinite(t) and math.isfinite(v)) for t, v in pts):
+            raise ValueError("profile times and values must be finite")
+        self.times = tuple(t for t, _ in pts)
+        self.values = tuple(v for _, v in pts)
+        self._i = 0
+
+    @classmethod
+    def parse(cls, text: str) -> Profile:
+        """Parse "t:v,t:v,..." (a single number means a constant)."""
+        text = text.strip()
+        try:
+            if ":" not in text:
+                return cls([(0.0, float(text))])
+            pts = []
+            for part in text.split(","):
+                t, v = part.split(":")
+                pts.append((float(t), float(v)))
+        except ValueError:
+            raise ValueError(f"profile {text!r}: expected time:value pairs like "
+                             "'0:15,100:18,700:15'") from None
+        return cls(pts)
+
+    @classmethod
+    def constant(cls, value: float) -> Profile:
+        return cls([(0.0, value)])
+
+    def value(self, t: float) -> float:
+        # Runs are forward in time: move the cached index instead of bisecting.
+        times, i = self.times, self._i
+        if t < times[i]:
+            i = 0
+        n = len(times)
+        while i + 1 < n and times[i + 1] <= t:
+            i += 1
+        self._i = i
+        return self.values[i]
+
+    def change_points(self) -> tuple[float, ...]:
+        return self.times
+
+    def __str__(self) -> str:
+        return ",".join(f"{t:g}:{v:g}" for t, v in zip(self.times, self.values, strict=True))
+
+
+class MudePolicy:
+    """Closed-loop full MUDE on one tank and one pump, with set-point and disturbance profiles.
+
+    `cv` is the controlled tank and `mv` the manipulated pump (0-based indices into the
+    Reading); `dist` the disturbance pump, driven by `disturbance` (absolute V) or, without a
+    profile, held at the voltage it had when the run started. The controller starts
+    bumplessly from the first reading (measured level, applied pump voltage).
+    """
+
+    def __init__(self, controller, setpoint: Profile, *, cv: int, mv: int,
+                 disturbance: Profile | None = None, dist: int | None = None, n_ao: int = 2):
+        from rig.mude import MudeController
+
+        if not isinstance(controller, MudeController):
+            raise TypeError("controller must be a rig.mude.MudeController")
+        if disturbance is not None and (dist is None or dist == mv):
+            raise ValueError("a disturbance profile needs a disturbance pump other than the "
+                             "manipulated one")
+        self.ctrl = controller
+        self.setpoint = setpoint
+        self.disturbance = disturbance
+        self.cv, self.mv, self.dist, self.n_ao = cv, mv, dist, n_ao
+        self._hold = [0.0] * n_ao
+        self._ctrl_step = controller.step
+        core = controller.core
+        self._inner = core.inner if hasattr(core, "inner") else core  # IndependentMude
+        self._u0 = controller.u0
+
+    @classmethod
+    def from_design(cls, design, *, u0: float, y0: float, u_min: float, u_max: float,
+                    setpoint: Profile, cv: int, mv: int, disturbance: Profile | None = None,
+                    dist: int | None = None, n_ao: int = 2) -> MudePolicy:
+        from rig.mude import MudeController
+
+        ctrl = MudeController(design, u0=u0, y0=y0, u_min=u_min, u_max=u_max)
+        return cls(ctrl, setpoint, cv=cv, mv=mv, disturbance=disturbance, dist=dist, n_ao=n_ao)
+
+    def start(self, reading: Reading) -> None:
+        self._hold = [float(v) for v in reading.pumps_applied_v[: self.n_ao]]
+        self.ctrl.reset(reading.levels_cm[self.cv], reading.pumps_applied_v[self.mv],
+                        self.setpoint.value(0.0))
+
+    def step(self, t_s: float, reading: Reading) -> Command:
+        c = self.setpoint.value(t_s)
+        u = self._ctrl_step(reading.levels_cm[self.cv], c)
+        pumps = list(self._hold)
+        pumps[self.mv] = u
+        if self.disturbance is not None:
+            pumps[self.dist] = self.disturbance.value(t_s)
+        inner = self._inner
+        return Command(tuple(pumps), c, inner.r_prime, inner.dhat, inner.u + self._u0)

@@ -1,0 +1,244 @@
+"""The host-side safety supervisor, checked every period inside the control loop.
+
+Rules (configured in [safety], see rig.config.SafetyConfig), in the order they are checked:
+
+| rule          | what it watches                                         | action          |
+|---------------|---------------------------------------------------------|-----------------|
+| `device`      | status WDT_TRIPPED or ESTOP latched                      | always trip     |
+| `float_switch`| status HIGH_LEVEL (a tank near overflow)                 | safety.action   |
+| `adc_fault`   | status ADC_FAULT (open wire / short)                     | safety.action   |
+| `sensor_range`| counts outside [sensor_min_counts, sensor_max_counts]    | safety.action   |
+| `sensor_rate` | a level step > max_rate_cm_per_s * dt + rate_margin_cm   | safety.action   |
+| `sensor_stuck`| a channel reads exactly the same counts for stuck_s      | safety.action   |
+| `level_high`  | a level above level_high_cm[tank]                        | safety.action   |
+| `level_low`   | a level below level_low_cm[tank]                         | safety.action   |
+| `overruns`    | >= overrun_burst missed deadlines within 100 periods     | safety.action   |
+| `link_loss`   | link_loss_periods consecutive failed exchanges           | always trip     |
+| `pump_limit`  | command above pump_max_v or below 0                      | limit the command |
+| `pump_slew`   | command changing faster than pump_slew_v_per_s           | limit the command |
+
+Why these actions: a latched device fault and a lost link leave nothing to control, so they
+always trip. The two actuator rules limit the command instead of tripping: a controller that
+saturates during a set-point step is normal operation, not a fault, and the limited value is
+what the controller's anti-windup sees (the loop feeds it the applied voltage next period).
+Every limiting streak is recorded as one event with its count.
+
+`check()` returns None or a `Violation`; in `warn` mode a violation is recorded as an event
+(once per rule until it clears) and None is returned. The per-period cost is a few
+comparisons per channel on plain ints and floats (the level limits are pre-converted to
+counts, so no conversion happens here).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivers.base import Status
+from drivers.calibration import Calibration
+
+ALWAYS_TRIP = ("device", "link_loss")
+OVERRUN_WINDOW = 100  # periods
+
+
+@dataclass
+class Violation:
+    rule: str
+    message: str
+    values: dict = field(default_factory=dict)
+    t_s: float = 0.0
+
+    def as_dict(self) -> dict:
+        return {"rule": self.rule, "message": self.message, "values": self.values,
+                "t_s": self.t_s}
+
+
+class Supervisor:
+    """Checks one period's reading; limits one period's command. No I/O, no clock."""
+
+    def __init__(self, safety: Any, calibration: Calibration, period_s: float, *,
+                 n_ai: int = 4, n_ao: int = 2, emit=None):
+        self.cfg = safety
+        self.cal = calibration
+        self.h = float(period_s)
+        self.n_ai, self.n_ao = n_ai, n_ao
+        self.warn_only = safety.action == "warn"
+        # level limits as counts: the check compares raw ints, no conversion per period
+        cal = calibration
+        self._hi_counts = [cal.level_counts(i, safety.level_high_cm[i]) for i in range(n_ai)]
+        self._lo_counts = [cal.level_counts(i, safety.level_low_cm[i]) for i in range(n_ai)]
+        self._cm_per_count = [30.0 / cal.level_span_counts[i] for i in range(n_ai)]
+        self._cmin, self._cmax = safety.sensor_min_counts, safety.sensor_max_counts
+        self._max_rate = safety.max_rate_cm_per_s
+        self._margin = safety.rate_margin_cm
+        self._stuck_periods = (max(1, round(safety.stuck_s / self.h)) if safety.stuck_s > 0
+                               else 0)
+        self._pmax = [float(v) for v in safety.pump_max_v[:n_ao]]
+        self._slew = safety.pump_slew_v_per_s * self.h  # V per period
+        self._emit = emit or (lambda kind, message, t_s, **data: None)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self, pumps_v: tuple[float, ...] | None = None) -> None:
+        """Start of a run: forget history; `pumps_v` is what the pumps are at now (slew)."""
+        self._prev_ai: list[int] | None = None
+        self._prev_cycle = 0
+        self._same_since = [0] * self.n_ai
+        self._misses: deque[tuple[int, int]] = deque()
+        self._miss_sum = 0
+        self._link_fail = 0
+        self._warned: set[str] = set()
+        self._last_v = list(pumps_v) if pumps_v is not None else [0.0] * self.n_ao
+        self._limiting = [0] * self.n_ao  # periods in the current limiting streak
+        self.limited_periods = 0
+        self.warnings = 0
+
+    def set_emit(self, emit) -> None:
+        self._emit = emit
+
+    # ------------------------------------------------------------------ per period
+    def check(self, t_s: float, cycle: int, ai, status: int, missed: int) -> Violation | None:
+        """One period's reading (raw counts and status) and how many periods were skipped
+        just before it. Returns the violation to trip on, or None."""
+        self._link_fail = 0
+        if status & 0x0F:
+            v = self._status_violation(status)
+            if v is not None and (v.rule in ALWAYS_TRIP or self._act(v, t_s)):
+                v.t_s = t_s
+                return v
+        cmin, cmax = self._cmin, self._cmax
+        hi, lo = self._hi_counts, self._lo_counts
+        prev = self._prev_ai
+        for i in range(self.n_ai):
+            c = ai[i]
+            if c < cmin or c > cmax:
+                v = Violation("sensor_range", f"tank {i + 1} sensor reads {c} counts, outside "
+                              f"{cmin}..{cmax}", {"tank": i + 1, "counts": c})
+                if self._act(v, t_s):
+                    return v
+                continue
+            if prev is not None:
+                p = prev[i]
+                if c != p:
+                    dt = (cycle - self._prev_cycle) * self.h
+                    step_cm = abs(c - p) * self._cm_per_count[i]
+                    if step_cm > self._max_rate * dt + self._margin:
+                        v = Violation("sensor_rate", f"tank {i + 1} level jumped {step_cm:.2f} cm "
+                                      f"in {dt:.3f} s (implausible)",
+                                      {"tank": i + 1, "counts": c, "prev_counts": p,
+                                       "step_cm": step_cm, "dt_s": dt})
+                        if self._act(v, t_s):
+                            return v
+                    self._same_since[i] = cycle
+                elif self._stuck_periods and cycle - self._same_since[i] >= self._stuck_periods:
+                    v = Violation("sensor_stuck", f"tank {i + 1} sensor stuck at {c} counts for "
+                                  f"{(cycle - self._same_since[i]) * self.h:.2f} s",
+                                  {"tank": i + 1, "counts": c})
+                    if self._act(v, t_s):
+                        return v
+            else:
+                self._same_since[i] = cycle
+            if c > hi[i] or c < lo[i]:
+                high = c > hi[i]
+                lim = self.cfg.level_high_cm[i] if high else self.cfg.level_low_cm[i]
+                level = self.cal.levels_cm(ai)[i]
+                v = Violation("level_high" if high else "level_low",
+                              f"tank {i + 1} level {level:.2f} cm {'above' if high else 'below'} "
+                              f"the {'high' if high else 'low'} limit {lim} cm",
+                              {"tank": i + 1, "level_cm": level, "limit_cm": lim, "counts": c})
+                if self._act(v, t_s):
+                    return v
+        self._prev_ai = ai
+        self._prev_cycle = cycle
+        if missed:
+            return self._overrun(t_s, cycle, missed)
+        return None
+
+    def link_failure(self, t_s: float, error: BaseException) -> Violation | None:
+        """An exchange failed this period; trips after link_loss_periods in a row."""
+        self._link_fail += 1
+        if self._link_fail >= self.cfg.link_loss_periods:
+            return Violation("link_loss", f"link lost: {self._link_fail} consecutive failed "
+                             f"exchanges (last: {error})",
+                             {"failures": self._link_fail, "error": str(error)}, t_s)
+        return None
+
+    def limit(self, volts: list[float], t_s: float) -> list[float]:
+        """Limit the command in place to [0, pump_max_v] and the slew rate; returns it."""
+        last = self._last_v
+        slew = self._slew
+        for i in range(self.n_ao):
+            v = volts[i]
+            lim = 0
+            hi = self._pmax[i]
+            if v > hi:
+                v, lim = hi, 1
+            elif v < 0.0:
+                v, lim = 0.0, 1
+            d = v - last[i]
+            if d > slew:
+                v, lim = last[i] + slew, 2
+            elif d < -slew:
+                v, lim = last[i] - slew, 2
+            if lim:
+                if not self._limiting[i]:
+                    self._emit("limit", f"pump {i + 1} command {volts[i]:.3f} V limited to "
+                               f"{v:.3f} V ({'voltage limit' if lim == 1 else 'slew rate'})",
+                               t_s, pump=i + 1, asked_v=volts[i], limited_v=v,
+                               rule="pump_limit" if lim == 1 else "pump_slew")
+                self._limiting[i] += 1
+                self.limited_periods += 1
+                volts[i] = v
+            elif self._limiting[i]:
+                self._emit("limit_end", f"pump {i + 1} command within limits again after "
+                           f"{self._limiting[i]} limited periods", t_s, pump=i + 1,
+                           periods=self._limiting[i])
+                self._limiting[i] = 0
+            last[i] = v
+        return volts
+
+    def note_output(self, volts) -> None:
+        """The outputs were set to `volts` outside limit() (e.g. zeroed): slew from there."""
+        self._last_v = list(volts)
+
+    # ------------------------------------------------------------------ helpers
+    def _status_violation(self, status: int) -> Violation | None:
+        names = Status.names(status)
+        vals = {"status": status, "flags": names}
+        if status & (Status.WDT_TRIPPED | Status.ESTOP):
+            which = [n for n in names if n in ("WDT_TRIPPED", "ESTOP")]
+            return Violation("device", f"device reports {' '.join(which)} latched (outputs held "
+                             "at 0)", vals)
+        if status & Status.HIGH_LEVEL:
+            return Violation("float_switch", "device reports HIGH_LEVEL: a float switch is up "
+                             "(tank near overflow)", vals)
+        if status & Status.ADC_FAULT:
+            return Violation("adc_fault", "device reports ADC_FAULT: a sensor reads outside its "
+                             "electrical range (open wire or short)", vals)
+        return None
+
+    def _act(self, v: Violation, t_s: float) -> bool:
+        """True: trip on v. In warn mode, record it once per rule and carry on."""
+        v.t_s = t_s
+        if not self.warn_only:
+            return True
+        if v.rule not in self._warned:
+            self._warned.add(v.rule)
+            self.warnings += 1
+            self._emit("warning", v.message, t_s, rule=v.rule, values=v.values)
+        return False
+
+    def _overrun(self, t_s: float, cycle: int, missed: int) -> Violation | None:
+        q = self._misses
+        q.append((cycle, missed))
+        self._miss_sum += missed
+        while q and q[0][0] <= cycle - OVERRUN_WINDOW:
+            self._miss_sum -= q.popleft()[1]
+        if self._miss_sum >= self.cfg.overrun_burst:
+            v = Violation("overruns", f"{self._miss_sum} missed deadlines within "
+                          f"{OVERRUN_WINDOW} periods (limit {self.cfg.overrun_burst})",
+                          {"missed": self._miss_sum, "window_periods": OVERRUN_WINDOW})
+            if self._act(v, t_s):
+                return v
+        return None

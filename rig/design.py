@@ -422,10 +422,7 @@ def iae_ld_normalised(rho: float, beta: float, lam: float = 1.0, *, n: int = 100
     total, peak, y0 = 0.0, 0.0, 0.0
     for j in range(1, max_delays + 1):
         # forcing on [j, j+1]: -beta y(t-1) + v(t-1)
-        if j == 1:
-            v = np.ones(n + 1)
-        else:
-            v = np.exp(-(t + (j - 2)) / lam)
+        v = np.ones(n + 1) if j == 1 else np.exp(-(t + (j - 2)) / lam)
         f = -beta * y_prev + v
         g = one_m * f[:-1] + c1 * (f[1:] - f[:-1])
         y = np.empty(n + 1)
@@ -537,11 +534,11 @@ def paper_comparison(k: float, T: float, tau: float, beta: float | None = None,
     Returns None otherwise, else {"case", "paper_beta", "paper_beta_mst" (the exact Mst the
     paper's beta gives), "beta", "beta_rel_diff" ((beta - paper)/paper), "note"}.
     """
-    for case, theta, pb in PAPER_PAIRS:
-        if all(abs(x - y) <= 1e-6 * abs(y) for x, y in zip((k, T, tau), theta, strict=True)):
-            break
-    else:
+    match = [(c, pb) for c, theta, pb in PAPER_PAIRS
+             if all(abs(x - y) <= 1e-6 * abs(y) for x, y in zip((k, T, tau), theta, strict=True))]
+    if not match:
         return None
+    case, pb = match[0]
     if lam != 1.0 or mst_target != 2.0:
         return None
     rho = tau / (T + tau)

@@ -1,0 +1,485 @@
+"""TankDAQ-C backend (specs/tankdaq-can.md) on any python-can interface.
+
+    daq = CanDAQ(interface="socketcan", channel="can0", node=1, period_s=0.01)
+    daq = CanDAQ(interface="slcan", channel="/dev/ttyACM0", bitrate=500000)
+    with daq:                       # heartbeat, NMT start, operational, a first zero exchange
+        r = daq.exchange((ao0, ao1))    # PUMP_CMD -> LEVELS + STATUS, within one period
+
+One period, one exchange: PUMP_CMD (seq, crc8) out; LEVELS then STATUS (seq echo, crc8) back.
+LEVELS carries neither seq nor crc, so it is accepted only when the STATUS that immediately
+follows it matches the command's seq and crc8; every other frame is stale and discarded
+(counted). An attempt ends at its timeout, at a bad crc8, or at a STATUS whose LEVELS was
+lost; one retry (new seq) runs when the rest of the period can hold it. A reading the driver
+returns is always an intact, matching pair: a corrupted one is never handed out.
+
+Timeouts come from the period: the exchange has the period (`timeout_s` overrides), the first
+attempt half of it, the retry what is left. On a real bus an attempt needs at least the wire
+time of three frames; a period shorter than that is reported (event) and the exchange gets
+the wire time.
+
+Heartbeat supervision happens at each call (the loop calls every period): the node is lost
+after `heartbeat_timeout_s` without HEARTBEAT (counted, event, LinkLost). Exchanges that fail
+before that raise DeviceSilent at once. When heartbeats return the driver reconnects in the
+same call: it NMT-starts a node that came back pre-operational and goes on with the exchange.
+A heartbeat saying the node left operational state behind our back (reset, power cycle)
+is handled the same way.
+
+Fault policy (`auto_clear`): a node that was lost has latched WDT_TRIPPED and holds its pumps
+at 0. By default ("never") the driver does not clear it: the readings keep reporting
+WDT_TRIPPED with ao_applied 0 until the caller (the supervisor, the operator) calls
+clear_faults(), because whether it is safe to run the pumps again after a link loss is a
+decision above the link. "open" clears a WDT_TRIPPED found at open; "reconnect" also clears
+the one a link loss left. ESTOP is never cleared automatically.
+
+Bus errors (can.CanError on send/receive, error frames) are counted in bus_errors; an
+interface that keeps failing is reopened on the next call.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from drivers import can_codec as codec
+from drivers.base import (
+    DAQ,
+    DAQError,
+    DeviceInfo,
+    DeviceSilent,
+    LinkLost,
+    LinkStats,
+    PortAbsent,
+    ProtocolError,
+    RawReading,
+    Status,
+)
+
+# Worst-case classic CAN frame with 8 data bytes and bit stuffing, bits.
+_FRAME_BITS = 135
+_WIRELESS = {"virtual"}  # interfaces with no wire time
+AUTO_CLEAR = ("never", "open", "reconnect")
+
+
+@dataclass
+class CanLinkStats(LinkStats):
+    """LinkStats plus what only CAN has."""
+
+    stale_frames: int = 0  # LEVELS not followed by its STATUS, answers of earlier attempts
+    unpaired: int = 0  # a matching STATUS whose LEVELS was lost
+    bad_frames: int = 0  # wrong DLC for the id
+    nmt_starts: int = 0
+    error_frames: int = 0  # also counted in bus_errors
+
+
+class _Fail(Exception):
+    """One attempt failed; `kind` says how (timeout, crc, unpaired, bus)."""
+
+    def __init__(self, kind: str):
+        self.kind = kind
+
+
+class CanDAQ(DAQ):
+    backend = "can"
+
+    def __init__(self, interface: str = "virtual", channel: str = "tankdaq",
+                 bitrate: int = 500000, node: int = 1, *, period_s: float = 0.1,
+                 heartbeat_timeout_s: float = 0.35, timeout_s: float | None = None,
+                 open_timeout_s: float | None = None, auto_clear: str = "never",
+                 stop_on_close: bool = False, bus_kwargs: dict | None = None):
+        super().__init__()
+        if auto_clear not in AUTO_CLEAR:
+            raise ValueError(f"auto_clear must be one of {AUTO_CLEAR}, got {auto_clear!r}")
+        self.interface = interface
+        self.channel = channel
+        self.bitrate = int(bitrate)
+        self.node = int(node)
+        self.ids = codec.frame_ids(self.node)
+        self.period_s = float(period_s)
+        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
+        self.auto_clear = auto_clear
+        self.stop_on_close = stop_on_close
+        self.bus_kwargs = dict(bus_kwargs or {})
+        self.stats = CanLinkStats()
+        wire = 0.0 if interface in _WIRELESS else 3 * _FRAME_BITS / self.bitrate
+        self.min_attempt_s = wire
+        self.exchange_timeout_s = max(float(timeout_s or self.period_s), wire)
+        self.attempt_timeout_s = max(self.exchange_timeout_s / 2, wire)
+        self.open_timeout_s = (open_timeout_s if open_timeout_s is not None
+                               else max(1.0, 3 * self.heartbeat_timeout_s))
+        self._bus: can.BusABC | None = None
+        self._info: DeviceInfo | None = None
+        self._seq = 0
+        self._link = "closed"  # closed | up | lost
+        self._node_state: int | None = None
+        self._last_hb = 0.0
+        self._lost_at = 0.0
+        self._bus_failures = 0
+        self._last_status = 0
+        self._clear_next = False
+        self._ticks: int | None = None
+        self._t_device = 0.0
+
+    @classmethod
+    def from_config(cls, cfg: Any, *, realtime: bool = False) -> CanDAQ:
+        c = cfg.daq.can
+        return cls(interface=c.interface, channel=c.channel, bitrate=c.bitrate, node=c.node,
+                   heartbeat_timeout_s=c.heartbeat_timeout_s, period_s=cfg.loop.period_s,
+                   auto_clear=getattr(c, "auto_clear", "never"))
+
+    # ------------------------------------------------------------------ lifecycle
+    def _where(self) -> str:
+        return f"node {self.node} on {self.interface} channel {self.channel!r}"
+
+    def _open_bus(self) -> can.BusABC:
+        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                   for i in (self.ids.levels, self.ids.status, self.ids.heartbeat)]
+        try:
+            return can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
+                           can_filters=filters, **self.bus_kwargs)
+        except Exception as e:  # noqa: BLE001 - python-can raises many kinds; one clear line
+            raise PortAbsent(f"cannot open CAN interface {self.interface!r} channel "
+                             f"{self.channel!r}: {e}; check --can-interface / --can-channel"
+                             ) from e
+
+    def open(self) -> DeviceInfo:
+        if self._is_open:
+            return self.describe()
+        self._bus = self._open_bus()
+        try:
+            self._connect()
+        except BaseException:
+            self._shutdown_bus()
+            raise
+        self._is_open = True
+        if self.period_s < self.min_attempt_s * 2:
+            self._event("period_short", f"period {self.period_s * 1e3:.2f} ms leaves no room "
+                        f"for a retry at {self.bitrate} bit/s (3 frames take "
+                        f"{self.min_attempt_s * 1e3:.2f} ms)")
+        first = self._transact(0, 0, 0)  # proves the PUMP_CMD path, learns the status
+        if self.auto_clear != "never" and self._clearable(first.status):
+            self._event("auto_clear", f"clearing {Status.names(first.status)} found at open")
+            self.clear_faults()
+        self._info = DeviceInfo(
+            backend="can", proto=1,
+            extra={"node": self.node, "interface": self.interface, "channel": self.channel,
+                   "bitrate": self.bitrate, "nmt_state": codec.STATE_NAMES.get(
+                       self._node_state or 0, "?"),
+                   "status_at_open": Status.names(first.status),
+                   "exchange_timeout_s": self.exchange_timeout_s})
+        return self._info
+
+    def _connect(self) -> None:
+        """Wait for a heartbeat, NMT-start the node, wait until it says operational."""
+        t_end = time.monotonic() + self.open_timeout_s
+        self._node_state = None
+        while self._node_state is None:
+            self._recv_one(t_end)
+            if time.monotonic() >= t_end and self._node_state is None:
+                raise DeviceSilent(f"no heartbeat from TankDAQ {self._where()} within "
+                                   f"{self.open_timeout_s:.1f} s: is it powered and on the "
+                                   "bus, and are the bit rate and node id right?")
+        if self._node_state != codec.STATE_OPERATIONAL:
+            self._nmt(codec.NMT_START)
+            while self._node_state != codec.STATE_OPERATIONAL:
+                if time.monotonic() >= t_end:
+                    raise DeviceSilent(f"TankDAQ {self._where()} stayed "
+                                       f"{codec.STATE_NAMES.get(self._node_state or 0, '?')} "
+                                       "after NMT start")
+                self._recv_one(t_end)
+        self._link = "up"
+
+    def describe(self) -> DeviceInfo:
+        if self._info is None:
+            raise DAQError("the CAN DAQ is not open")
+        return self._info
+
+    def close(self) -> None:
+        if self._bus is None:
+            self._is_open = False
+            return
+        if self._is_open and self._link == "up":
+            try:
+                self._transact(0, 0, 0)
+            except DAQError as e:
+                self._event("close", f"zeroing outputs on close failed: {e}")
+        if self.stop_on_close:
+            try:
+                self._nmt(codec.NMT_STOP)
+            except DAQError as e:
+                self._event("close", f"NMT stop failed: {e}")
+        self._shutdown_bus()
+        self._is_open = False
+        self._link = "closed"
+
+    def _shutdown_bus(self) -> None:
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception as e:  # noqa: BLE001 - closing must not raise
+                self._event("bus_error", f"shutting the bus down failed: {e}")
+
+    # ------------------------------------------------------------------ the periodic traffic
+    def exchange(self, ao: tuple[int, ...] | list[int]) -> RawReading:
+        if len(ao) != 2:
+            raise ValueError(f"TankDAQ-C has 2 outputs, got {len(ao)} values")
+        a0, a1 = int(ao[0]), int(ao[1])
+        if not (0 <= a0 <= codec.DAC_MAX and 0 <= a1 <= codec.DAC_MAX):
+            raise ValueError(f"DAC counts must be 0..{codec.DAC_MAX}, got {a0}, {a1}")
+        flags = 0
+        if self._clear_next:
+            self._clear_next = False
+            if self._clearable(self._last_status | Status.WDT_TRIPPED):
+                flags = codec.FLAG_CLEAR_FAULTS
+                self._event("auto_clear", "clearing WDT_TRIPPED left by the link loss")
+        return self._transact(a0, a1, flags)
+
+    def estop(self) -> int:
+        return self._transact(0, 0, codec.FLAG_ESTOP).status
+
+    def clear_faults(self) -> int:
+        return self._transact(0, 0, codec.FLAG_CLEAR_FAULTS).status
+
+    @staticmethod
+    def _clearable(status: int) -> bool:
+        return bool(status & Status.WDT_TRIPPED) and not status & Status.ESTOP
+
+    def _transact(self, a0: int, a1: int, flags: int) -> RawReading:
+        if not self._is_open and self._link != "closed":
+            raise DAQError("the CAN DAQ is not open")
+        if self._bus is None:
+            if self._link == "closed":
+                raise DAQError("the CAN DAQ is not open")
+            self._reopen_bus()
+        t0 = time.monotonic()
+        self.stats.requests += 1
+        self._drain()
+        self._supervise(t0)
+        deadline = t0 + self.exchange_timeout_s
+        kinds = []
+        for attempt in range(2):
+            now = time.monotonic()
+            if attempt == 0:
+                end = min(now + self.attempt_timeout_s, deadline)
+            else:
+                if deadline - now <= max(self.min_attempt_s, 1e-4):
+                    break
+                self.stats.retries += 1
+                self._event("retry", f"retrying after {kinds[-1]}", seq=self._seq)
+                end = deadline
+            try:
+                return self._attempt(a0, a1, flags, end)
+            except _Fail as f:
+                kinds.append(f.kind)
+        what = ", then ".join(kinds)
+        if "timeout" in kinds or "bus" in kinds:
+            raise DeviceSilent(f"TankDAQ {self._where()} gave no intact answer within "
+                               f"{self.exchange_timeout_s * 1e3:.1f} ms ({what})")
+        raise ProtocolError(f"TankDAQ {self._where()}: no intact answer ({what})")
+
+    def _attempt(self, a0: int, a1: int, flags: int, end: float) -> RawReading:
+        self._seq = seq = (self._seq + 1) & 0xFF
+        data = codec.encode_pump_cmd(a0, a1, seq, flags)
+        t_send = time.monotonic()
+        self._send(self.ids.pump_cmd, data)
+        levels: bytes | None = None
+        ids = self.ids
+        bus = self._bus
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                self.stats.timeouts += 1
+                self._event("timeout", f"no answer to seq {seq} within "
+                            f"{(end - t_send) * 1e3:.1f} ms", seq=seq)
+                raise _Fail("timeout")
+            try:
+                msg = bus.recv(timeout=left)
+            except can.CanError as e:
+                self._bus_error(f"receive failed: {e}")
+                raise _Fail("bus") from e
+            if msg is None:
+                continue
+            self.stats.frames_rx += 1
+            if msg.is_error_frame:
+                self._error_frame()
+                levels = None  # whatever the error frame destroyed, the pair is broken
+                continue
+            fid = msg.arbitration_id
+            if fid == ids.levels:
+                if levels is not None:
+                    self._stale("LEVELS not followed by its STATUS")
+                levels = bytes(msg.data)
+            elif fid == ids.status:
+                pair, levels = levels, None
+                try:
+                    st = codec.decode_status(msg.data)
+                except codec.CrcError:
+                    self.stats.crc_errors += 1
+                    self._event("crc_error", f"STATUS crc8 mismatch (waiting for seq {seq})",
+                                data=bytes(msg.data).hex())
+                    raise _Fail("crc") from None
+                except codec.FrameError as e:
+                    self._bad_frame(str(e))
+                    raise _Fail("crc") from None
+                if st.seq != seq:
+                    self.stats.seq_mismatches += 1
+                    self._event("stale", f"STATUS seq {st.seq} while waiting for {seq}")
+                    if pair is not None:
+                        self.stats.stale_frames += 1
+                    continue
+                if pair is None:
+                    self.stats.unpaired += 1
+                    self._event("unpaired", f"STATUS seq {seq} without its LEVELS")
+                    raise _Fail("unpaired")
+                try:
+                    ai = codec.decode_levels(pair)
+                except codec.FrameError as e:
+                    self._bad_frame(str(e))
+                    raise _Fail("crc") from None
+                rtt = time.monotonic() - t_send
+                self._last_status = st.status
+                return RawReading(self._device_time(st.ticks), ai, st.status,
+                                  (st.ao0_applied, st.ao1_applied), rtt)
+            elif fid == ids.heartbeat:
+                self._on_heartbeat(bytes(msg.data))
+
+    # ------------------------------------------------------------------ frames in and out
+    def _send(self, arbitration_id: int, data: bytes) -> None:
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        try:
+            self._bus.send(msg, timeout=self.attempt_timeout_s)
+        except can.CanError as e:
+            self._bus_error(f"send of id {arbitration_id:#05x} failed: {e}")
+            raise _Fail("bus") from e
+        self.stats.frames_tx += 1
+        self._bus_failures = 0
+
+    def _nmt(self, command: int) -> None:
+        try:
+            self._send(self.ids.nmt, codec.encode_nmt(command, self.node))
+        except _Fail:
+            raise DeviceSilent(f"cannot send NMT to {self._where()}") from None
+        if command == codec.NMT_START:
+            self.stats.nmt_starts += 1
+
+    def _recv_one(self, t_end: float) -> None:
+        """Receive and dispatch one frame (open and drain: heartbeats, stale answers)."""
+        try:
+            msg = self._bus.recv(timeout=max(0.0, min(0.05, t_end - time.monotonic())))
+        except can.CanError as e:
+            self._bus_error(f"receive failed: {e}")
+            return
+        if msg is not None:
+            self._dispatch_idle(msg)
+
+    def _drain(self) -> None:
+        """Take what arrived between exchanges: heartbeats, late answers, error frames."""
+        bus = self._bus
+        for _ in range(1000):
+            try:
+                msg = bus.recv(timeout=0.0)
+            except can.CanError as e:
+                self._bus_error(f"receive failed: {e}")
+                return
+            if msg is None:
+                return
+            self._dispatch_idle(msg)
+
+    def _dispatch_idle(self, msg: can.Message) -> None:
+        self.stats.frames_rx += 1
+        if msg.is_error_frame:
+            self._error_frame()
+        elif msg.arbitration_id == self.ids.heartbeat:
+            self._on_heartbeat(bytes(msg.data))
+        elif msg.arbitration_id == self.ids.levels:
+            self.stats.stale_frames += 1
+        elif msg.arbitration_id == self.ids.status:
+            self.stats.seq_mismatches += 1
+            self._event("stale", "STATUS arrived outside an exchange (a late answer)")
+
+    def _on_heartbeat(self, data: bytes) -> None:
+        try:
+            state = codec.decode_heartbeat(data)
+        except codec.FrameError as e:
+            self._bad_frame(str(e))
+            return
+        self._last_hb = time.monotonic()
+        if state != self._node_state and self._link == "up":
+            self._event("node_state", f"node {self.node} is now "
+                        f"{codec.STATE_NAMES.get(state, hex(state))}", state=state)
+        self._node_state = state
+
+    def _error_frame(self) -> None:
+        self.stats.bus_errors += 1
+        self.stats.error_frames += 1
+        self._event("bus_error", "error frame on the bus")
+
+    def _bus_error(self, message: str) -> None:
+        self.stats.bus_errors += 1
+        self._bus_failures += 1
+        self._event("bus_error", message)
+
+    def _bad_frame(self, message: str) -> None:
+        self.stats.bad_frames += 1
+        self._event("bad_frame", message)
+
+    def _stale(self, message: str) -> None:
+        self.stats.stale_frames += 1
+        self._event("stale", message)
+
+    def _device_time(self, ticks: int) -> float:
+        """Unwrap the 8-bit 10 ms device clock (unambiguous below 2.56 s between readings)."""
+        if self._ticks is None:
+            self._t_device = ticks * 0.01
+        else:
+            self._t_device += ((ticks - self._ticks) & 0xFF) * 0.01
+        self._ticks = ticks
+        return self._t_device
+
+    # ------------------------------------------------------------------ supervision
+    def _supervise(self, now: float) -> None:
+        if self._bus_failures >= 3:
+            self._reopen_bus()
+        if self._link == "up":
+            silent = now - self._last_hb
+            if silent > self.heartbeat_timeout_s:
+                self._link = "lost"
+                self._lost_at = self._last_hb
+                self.stats.heartbeat_losses += 1
+                self._event("heartbeat_lost", f"no heartbeat from {self._where()} for "
+                            f"{silent:.2f} s", silent_s=silent)
+                raise LinkLost(f"TankDAQ {self._where()} lost: no heartbeat for "
+                               f"{silent:.2f} s (its watchdog zeroes the pumps)")
+            if self._node_state != codec.STATE_OPERATIONAL:
+                self._link = "lost"  # reset or power-cycled behind our back
+                self._lost_at = self._last_hb - 1e-9
+        if self._link == "lost":
+            if self._last_hb <= self._lost_at:
+                raise LinkLost(f"TankDAQ {self._where()} lost "
+                               f"{now - self._lost_at:.2f} s ago; waiting for its heartbeat")
+            state = self._node_state
+            if state != codec.STATE_OPERATIONAL:
+                self._nmt(codec.NMT_START)
+            self._link = "up"
+            self.stats.reconnects += 1
+            self._event("reconnected", f"{self._where()} is back "
+                        f"({codec.STATE_NAMES.get(state or 0, '?')}); NMT start sent",
+                        state=state)
+            if self.auto_clear == "reconnect":
+                self._clear_next = True
+
+    def _reopen_bus(self) -> None:
+        self._event("bus_reopen", f"reopening {self.interface} channel {self.channel!r} "
+                    f"after {self._bus_failures} failures")
+        self._shutdown_bus()
+        self._bus_failures = 0
+        try:
+            self._bus = self._open_bus()
+        except PortAbsent as e:
+            self._bus = None
+            self._link = "lost"
+            raise LinkLost(str(e)) from e
+        self.stats.reconnects += 1

@@ -193,6 +193,14 @@ class TuningConfig:
     retries: int = _f(2, "retries of an experiment after a transient fault", lo=0, hi=10)
     disturbance_v: float = _f(1.0, "evaluation input disturbance on the disturbance pump, V",
                               lo=-12.0, hi=12.0)
+    excitation_period_s: float = _f(100.0, "period of the square-wave IFT excitation, s",
+                                    lo=0.0, lo_open=True)
+    ref_peak_ratio: float = _f(2.0, "peak of the r' of experiments 2/3 (r' = y1, u1), scaled "
+                               "down to this times the excitation's peak", lo=0.0,
+                               lo_open=True, hi=100.0)
+    reg_kp: float = _f(0.05, "safe regulator (before identification): proportional gain, V/cm",
+                       lo=0.0, hi=10.0)
+    reg_ti_s: float = _f(100.0, "safe regulator: integral time, s (0 = no integral)", lo=0.0)
 
 
 @dataclass(frozen=True)

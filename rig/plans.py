@@ -1,0 +1,366 @@
+"""The tuning session's plans: identify -> IFT -> design -> evaluate (interpreted by rig.engine).
+
+Each plan is a generator yielding engine messages (Experiment, Save, Load, Note, Progress)
+and returning its result. They hold the experiment policy decisions; the engine holds the
+loop, safety, retries and checkpoints. Operating point: the controlled level y0 from
+[operating_point], and the pump voltage u0 that holds it, measured at identification.
+
+- identify: the safe regulator (rig.policies.SafeRegulator) brings the level to y0 and
+  holds it until steady (SteadyDetector: 1 s means within settle_band_cm of their mean over
+  settle_window_s, the mean within the band of y0); u0 is the mean pump voltage over that
+  window. Open-loop step of step_v from u0, recorded until settled; FOPDT fit
+  (rig.identify). The fitted delay includes the loop's one-period computational delay.
+- ift: tuning.iterations iterations of the experiments of rig.ift.plan(method), each on the
+  independent MUDE loop around (y0, u0) with the current theta; before each experiment the
+  loop regulates at y0 (r' = 0) until steady and at least settle_s; the signals are taken
+  as deviations from that steady baseline. r' of e1 (and e1b): the designed square wave with
+  amplitude excitation_cm / k (the loop's DC gain from r' to y is k); r' of e2, e3 from e1's
+  record, scaled down to the same peak (rig.ift undoes the scale). Before the experiments of
+  a new theta, rig.ift.safeguard (stability with the best-known plant, robust-stability
+  margin, step limit).
+- design: beta from the Mst target, Tm = tau, for the identified model ("original") and the
+  tuned one ("tuned").
+- evaluate: the Table 2 profile on the full loop for both designs; IAE per window.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Generator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from rig.engine import Experiment, ExperimentResult, Load, Note, Progress, Save
+from rig.mude import MudeController, MudeDesign
+from rig.policies import IndependentLoop, ProfileRun, SafeRegulator, StepTest
+
+Plan = Generator[Any, Any, Any]
+
+# The Table 2 profile (paper section 5, coupled tanks) and its IAE windows, s.
+PROFILE = {"sp_step": 3.0, "t_sp1": 100.0, "t_ld": 400.0, "t_sp2": 700.0, "t_end": 900.0}
+IAE_WINDOWS = {"sp1": (101.0, 400.0), "ld": (401.0, 700.0), "sp2": (701.0, 900.0)}
+STEP_PRE_S = 20.0  # open-loop hold at u0 before the identification step
+
+
+@dataclass(frozen=True)
+class Rig:
+    """What every plan needs from the config, resolved once (0-based channel indices)."""
+
+    cfg: Any
+    cv: int
+    mv: int
+    dist: int
+    h: float
+    y0: float
+    u_min: float
+    u_max: float
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> Rig:
+        c = cfg.controller
+        u_max = min(c.u_max_v, cfg.safety.pump_max_v[cfg.channels.mv_pump - 1])
+        return cls(cfg, cfg.channels.cv_tank - 1, cfg.channels.mv_pump - 1,
+                   cfg.channels.dist_pump - 1, cfg.loop.period_s,
+                   cfg.operating_point.y0_cm, c.u_min_v, u_max)
+
+    def level(self, res: ExperimentResult) -> np.ndarray:
+        return res.columns[f"level{self.cv + 1}_cm"]
+
+    def pump_cmd(self, res: ExperimentResult) -> np.ndarray:
+        return res.columns[f"pump{self.mv + 1}_cmd_v"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Time estimates (for the progress display's "time left")
+
+
+def experiments_per_iteration(cfg: Any) -> int:
+    from rig import ift
+
+    return len(ift.plan(cfg.tuning.method))
+
+
+def estimate_s(cfg: Any, iterations: int) -> dict[str, float]:
+    """Rough rig time of each phase (settling taken at its minimum plus a window)."""
+    op, t = cfg.operating_point, cfg.tuning
+    settle = max(t.settle_s, op.settle_window_s)
+    exp = settle + t.experiment_s
+    return {"identify": 600.0 + 2.5 * op.settle_window_s + 500.0,
+            "ift": iterations * experiments_per_iteration(cfg) * exp,
+            "evaluate": 2 * (settle + PROFILE["t_end"])}
+
+
+# ---------------------------------------------------------------------------------------------
+# identify
+
+
+def identify(rig: Rig, *, remaining_s: float = math.nan) -> Plan:
+    """Reach y0, measure u0, step, fit. Returns {k, T, tau, u0, y0, fit...}."""
+    saved = yield Load("identify")
+    if saved is not None:
+        return saved
+    cfg = rig.cfg
+    op, tu = cfg.operating_point, cfg.tuning
+    yield Progress("identify: reach the operating point and step", remaining_s=remaining_s)
+
+    def build():
+        reg = SafeRegulator(cv=rig.cv, mv=rig.mv, y0=rig.y0, u_ff=op.u0_v, kp=tu.reg_kp,
+                            ti=tu.reg_ti_s, h=rig.h, u_min=rig.u_min, u_max=rig.u_max,
+                            band=op.settle_band_cm, window_s=op.settle_window_s,
+                            min_s=op.settle_window_s)
+        step = _StepAfter(reg, rig, cfg)
+        return reg, step
+
+    res = yield Experiment("identify/step", build, duration_s=op.settle_timeout_s + STEP_PRE_S,
+                           settle_timeout_s=op.settle_timeout_s, label="identification step",
+                           must_finish=True)
+    u0 = res.info["u_before"]
+    model = fit_step(rig, res)
+    out = {"k": model["k"], "T": model["T"], "tau": model["tau"], "u0": u0, "y0": rig.y0,
+           "step_v": op.step_v, "fit": model}
+    yield Note("identified", f"FOPDT k = {out['k']:.4g} cm/V, T = {out['T']:.4g} s, "
+               f"tau = {out['tau']:.4g} s at u0 = {u0:.4g} V, y0 = {rig.y0:.4g} cm",
+               theta=[out["k"], out["T"], out["tau"]], u0=u0)
+    yield Save("identify", out)
+    return out
+
+
+class _StepAfter(StepTest):
+    """StepTest from the voltage the safe regulator measured (known only after settling)."""
+
+    def __init__(self, reg: SafeRegulator, rig: Rig, cfg: Any):
+        op = cfg.operating_point
+        super().__init__(cv=rig.cv, mv=rig.mv, u_before=math.nan, u_after=math.nan,
+                         pre_s=STEP_PRE_S, h=rig.h, band=op.settle_band_cm,
+                         window_s=op.settle_window_s)
+        self.reg, self.step_v = reg, op.step_v
+        self.u_min, self.u_max = rig.u_min, rig.u_max
+
+    def start(self, reading) -> None:
+        super().start(reading)
+        self.u_before = self.reg.u_ss
+        self.u_after = min(self.u_max, max(self.u_min, self.u_before + self.step_v))
+
+
+def fit_step(rig: Rig, res: ExperimentResult) -> dict:
+    """FOPDT fit of the recorded step (rig.identify), in deviation from the pre-step hold."""
+    from rig import identify as ident
+
+    t = res.columns["t_s"]
+    u = rig.pump_cmd(res)
+    y = rig.level(res)
+    fit = ident.fit_step(t, u, y)
+    return _as_model(fit)
+
+
+def _as_model(fit: Any) -> dict:
+    if isinstance(fit, dict):
+        d = dict(fit)
+    elif hasattr(fit, "as_dict"):
+        d = fit.as_dict()
+    elif hasattr(fit, "to_dict"):
+        d = fit.to_dict()
+    else:
+        d = {k: getattr(fit, k) for k in ("k", "T", "tau")}
+    return {k: (float(v) if isinstance(v, int | float | np.floating) else v)
+            for k, v in d.items() if _jsonable(v)}
+
+
+def _jsonable(v: Any) -> bool:
+    return isinstance(v, str | int | float | bool | list | tuple | dict | np.floating) or v is None
+
+
+# ---------------------------------------------------------------------------------------------
+# ift
+
+
+def _independent(rig: Rig, theta: tuple[float, float, float], u0: float) -> MudeController:
+    k, T, tau = theta
+    d = MudeDesign(k=k, T=T, tau=tau, beta=0.0, Tm=tau, lam=rig.cfg.controller.lam, h=rig.h)
+    return MudeController(d, u0=u0, y0=rig.y0, u_min=rig.u_min, u_max=rig.u_max,
+                          independent=True)
+
+
+class _Experiment(IndependentLoop):
+    """An IFT experiment continuing its settle phase; reports that phase's baseline."""
+
+    def __init__(self, settle: IndependentLoop, rig: Rig, r_prime: np.ndarray):
+        super().__init__(settle.ctrl, cv=rig.cv, mv=rig.mv, r_prime=r_prime.tolist(),
+                         fresh=False)
+        self.settle_phase = settle
+
+    def info(self) -> dict:
+        return self.settle_phase.info()
+
+
+def ift_record(rig: Rig, res: ExperimentResult, u0: float, scale: float):
+    """The ift.Record of one experiment: deviations from the settled baseline."""
+    from rig import ift
+
+    c = res.columns
+    yb, db = res.info["y"], res.info["dhat"]
+    r = c["r_prime"]
+    y = rig.level(res) - yb
+    dhat = c["dhat"] - db
+    u = r - dhat  # = (u - u0) + dhat_baseline: u in deviation from its settled value
+    return ift.Record(r=r, y=y, u=u, dhat=dhat, scale=scale)
+
+
+def run_ift(rig: Rig, theta0: tuple[float, float, float], u0: float, iterations: int,
+            *, remaining_s: float = math.nan) -> Plan:
+    """IFT iterations from theta0. Returns {theta: [theta per iteration, first = theta0],
+    theta_final, iterations: [ift step dicts], safeguards: [...], stopped: reason or ""}."""
+    from rig import ift
+
+    cfg = rig.cfg
+    tu, op = cfg.tuning, cfg.operating_point
+    lam = cfg.controller.lam
+    specs = ift.plan(tu.method)
+    per_exp = max(tu.settle_s, op.settle_window_s) + tu.experiment_s
+    theta = tuple(float(x) for x in theta0)
+    thetas = [list(theta)]
+    steps: list[dict] = []
+    guards: list[dict] = []
+    previous = None
+    stopped = ""
+    for i in range(1, iterations + 1):
+        if i > 1:
+            proposed = previous.next_theta
+            theta_run, verdict = ift.safeguard(theta, proposed, theta, h=rig.h, lam=lam,
+                                               min_rs_margin=tu.min_rs_margin,
+                                               max_step=tu.max_step)
+            guards.append({"iteration": i, "proposed": list(proposed), **verdict.as_dict()})
+            if not verdict.ok:
+                stopped = f"iteration {i}: safeguard refused every step: {verdict.reason}"
+                yield Note("safeguard", stopped, iteration=i, verdict=verdict.as_dict())
+                break
+            if tuple(theta_run) != tuple(proposed):
+                yield Note("safeguard", f"iteration {i}: {verdict.reason}", iteration=i,
+                           verdict=verdict.as_dict())
+            theta = tuple(float(x) for x in theta_run)
+        amp = tu.excitation_cm / theta[0]
+        exc = ift.excitation(amp, tu.experiment_s, rig.h, period_s=tu.excitation_period_s)
+        records: dict[str, Any] = {}
+        for j, spec in enumerate(specs, 1):
+            left = remaining_s - ((i - 1) * len(specs) + j - 1) * per_exp
+            yield Progress("ift", i, iterations, j, len(specs), remaining_s=left)
+            r, scale = ift.reference_for(spec, records, exc, max_abs=amp * tu.ref_peak_ratio)
+
+            def build(theta=theta, r=r):
+                ctrl = _independent(rig, theta, u0)
+                settle = IndependentLoop(ctrl, cv=rig.cv, mv=rig.mv, settle=True,
+                                         band=op.settle_band_cm, window_s=op.settle_window_s,
+                                         min_s=tu.settle_s)
+                return settle, _Experiment(settle, rig, r)
+
+            res = yield Experiment(f"ift/i{i:02d}/{spec.name}", build,
+                                   duration_s=len(r) * rig.h + rig.h,
+                                   settle_timeout_s=op.settle_timeout_s,
+                                   label=f"IFT iteration {i} {spec.name}", must_finish=True)
+            records[spec.name] = ift_record(rig, res, u0, scale)
+        step = ift.ift_step(theta, records, h=rig.h, lam=lam, method=tu.method, iteration=i,
+                            previous=previous, max_step=tu.max_step)
+        d = step.as_dict()
+        steps.append(d)
+        yield Save(f"ift/{i:02d}", d)
+        previous = step
+        thetas.append(list(step.next_theta))
+    theta_final = thetas[-1] if not stopped else list(theta)
+    return {"theta": thetas, "theta_final": theta_final, "iterations": steps,
+            "safeguards": guards, "stopped": stopped}
+
+
+# ---------------------------------------------------------------------------------------------
+# design
+
+
+def designs(rig: Rig, original: tuple[float, float, float], tuned: tuple[float, float, float]
+            ) -> dict[str, dict]:
+    """The paper's design rule on both models: {name: {design: MudeDesign, analysis: dict}}."""
+    from rig import design as dz
+
+    c = rig.cfg.controller
+    out = {}
+    for name, theta in (("original", original), ("tuned", tuned)):
+        d, an = dz.design(*theta, lam=c.lam, mst=c.mst, method=c.beta_method, h=rig.h)
+        out[name] = {"design": d, "analysis": an.to_dict()}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluate
+
+
+def iae(t: np.ndarray, c: np.ndarray, y: np.ndarray, h: float) -> dict[str, float]:
+    """IAE of the Table 2 windows: sum |c - y| h over the samples with t in each window."""
+    e = np.abs(c - y)
+    return {name: float(np.sum(e[(t >= lo - 1e-9) & (t <= hi + 1e-9)]) * h)
+            for name, (lo, hi) in IAE_WINDOWS.items()}
+
+
+def evaluate(rig: Rig, u0: float, design: MudeDesign, name: str, *,
+             remaining_s: float = math.nan, index: int = 1) -> Plan:
+    """The Table 2 profile on the full loop with one design. Returns {iae, key}."""
+    cfg = rig.cfg
+    op, tu = cfg.operating_point, cfg.tuning
+    yield Progress(f"evaluate {name}", experiment=index, experiments=2,
+                   remaining_s=remaining_s)
+
+    def build():
+        ctrl = MudeController(design, u0=u0, y0=rig.y0, u_min=rig.u_min, u_max=rig.u_max)
+        kw = dict(cv=rig.cv, mv=rig.mv, dist=rig.dist, y0=rig.y0, dist_v=tu.disturbance_v,
+                  **PROFILE)
+        settle = ProfileRun(ctrl, settle=True, band=op.settle_band_cm,
+                            window_s=op.settle_window_s, min_s=tu.settle_s, **kw)
+        return settle, ProfileRun(ctrl, fresh=False, **kw)
+
+    res = yield Experiment(f"evaluate/{name}", build, duration_s=PROFILE["t_end"] + rig.h,
+                           settle_timeout_s=op.settle_timeout_s,
+                           label=f"Table 2 profile, {name} design", must_finish=True)
+    c = res.columns
+    return {"iae": iae(c["t_s"], c["setpoint_cm"], rig.level(res), rig.h), "key": res.key}
+
+
+# ---------------------------------------------------------------------------------------------
+# tune: the whole session
+
+
+def tune(cfg: Any, iterations: int | None = None) -> Plan:
+    """identify -> IFT -> design -> evaluate. Returns the session's result dict (without
+    the report's file names; rig.report adds those)."""
+    rig = Rig.from_config(cfg)
+    n = cfg.tuning.iterations if iterations is None else iterations
+    est = estimate_s(cfg, n)
+    total = sum(est.values())
+    ident = yield from identify(rig, remaining_s=total)
+    theta0 = (ident["k"], ident["T"], ident["tau"])
+    u0 = ident["u0"]
+    tuned = yield from run_ift(rig, theta0, u0, n, remaining_s=est["ift"] + est["evaluate"])
+    theta_final = tuple(tuned["theta_final"])
+    yield Progress("design", remaining_s=est["evaluate"])
+    ds = designs(rig, theta0, theta_final)
+    yield Save("designs", {k: {"theta": list(v["design"].theta), **v["analysis"]}
+                           for k, v in ds.items()})
+    evals = {}
+    for j, name in enumerate(("original", "tuned"), 1):
+        left = est["evaluate"] * (3 - j) / 2
+        evals[name] = yield from evaluate(rig, u0, ds[name]["design"], name, remaining_s=left,
+                                          index=j)
+        yield Save(f"evaluate/{name}", evals[name])
+    result = {
+        "identified": {"k": ident["k"], "T": ident["T"], "tau": ident["tau"], "u0": u0,
+                       "y0": rig.y0, "fit": ident.get("fit", {})},
+        "theta": tuned["theta"],
+        "theta_final": list(theta_final),
+        "ift": {"method": cfg.tuning.method, "iterations": tuned["iterations"],
+                "safeguards": tuned["safeguards"], "stopped": tuned["stopped"]},
+        "designs": {name: {"beta": v["design"].beta, "Tm": v["design"].Tm,
+                           "theta": list(v["design"].theta), "lam": v["design"].lam,
+                           "h": v["design"].h, "analysis": v["analysis"],
+                           "iae": evals[name]["iae"], "step": evals[name]["key"]}
+                    for name, v in ds.items()},
+        "operating_point": {"y0": rig.y0, "u0": u0},
+    }
+    return result

@@ -1,0 +1,322 @@
+"""The simulated coupled four-tank rig (behind the `sim` backend and the simulated devices).
+
+Plumbing (levels are measured from each tank's pressure-sensor tap, tanks are 30 cm tall):
+
+    pump 2 --(hose, transport delay ~1 s)--> tank 2 --(slot outlet)--> tank 4 --+--> sump
+    pump 1 --tee--+--(short hose)----------> tank 2                             |
+                  +----------------------->  tank 1 --(orifice)-->   tank 3 ----+--> sump
+                                                          tank 3 <--connecting pipe--> tank 4
+
+- Tanks 1 and 2 are the upper tanks; tanks 3 and 4 below them are joined near the floor by a
+  connecting pipe and drain to the sump through bottom orifices (Torricelli,
+  q = a sqrt(2 g h)). Tank 1 drains through a bottom orifice into tank 3.
+- Tank 2, the controlled tank, drains through a narrow vertical slot in its wall whose bottom
+  sits `slot_offset_cm` below the sensor tap. Torricelli's law integrated over the wetted slot
+  gives q = c H^{3/2} with H = level + offset. (A bottom orifice, q ~ H^{1/2}, was tried first:
+  its time constant grows with the level, so a large up-step fits with a *shorter* delay than
+  the small-signal one - negative, in fact - the opposite of what the paper measured. The slot
+  makes the time constant fall with the level, and reproduces the paper's bias.)
+- Pump 2 feeds tank 2 only, through a long hose: a pure transport delay `pipe_delay_s`
+  (ZOH-exact: the plant integrates the exact average of the delayed, piecewise-constant flow).
+- Pump 1 is the disturbance actuator: a tee sends `dist_split` of its flow straight into tank 2
+  (no delay, no lag) and the rest into tank 1. A pump-1 step therefore acts on tank 2 exactly
+  like an input disturbance of the paper's evaluation: extra inflow in parallel with pump 2's,
+  equivalent to dist_split * (V1 - dead band) volts on pump 2.
+- Pumps: flow = gain * (V - dead_band), 0 below the dead band, constant above `sat_v`.
+
+How the parameters were chosen (`TankParams.matched`, the defaults): at the tuning operating
+point (tank-2 level y0, pump-2 voltage u0) tank 2 linearises to K e^{-D s}/(T s + 1) with
+K = g_p / f'(y0), T = A_2 / f'(y0) and D = pipe_delay_s, where f(h) = c (h + z)^{3/2} is the
+slot outflow and g_p the pump gain. Taking the paper's tuned model K = 21.5 cm/V, T = 103 s,
+D = 1.0 s at y0 = 14 cm, u0 = 1.75 V (the start of the paper's identification step) and
+A = 150 cm^2 per tank fixes g_p = A K / T = 31.31 cm^3/(s V), c = A / (1.5 T sqrt(y0 + z)) and
+the pump dead band u0 - (y0 + z) / (1.5 K) = 1.068 V. The slot offset z is the one free shape
+parameter: the further its bottom lies below the sensor tap, the weaker the nonlinearity over
+the step. z = 8 cm (an 8 cm dead volume below the tap) makes the open-loop step
+1.75 V -> 2.35 V from steady state fit, by least squares, to K = 19.2 cm/V, T = 87 s,
+delay 1.9 s (the paper: 19.2, 88.2, 1.75), while a small step around y0 fits 21.45, 102.6, 1.03
+(z = 0 would give 18.3, 81.5, 2.15). tests/test_tanks.py measures both. The large step ends at
+25.5 cm, below the 27 cm safety limit and the 28 cm float switches. Tank 1's and the lower
+tanks' orifices (0.1 cm^2) and the connecting pipe (0.3 cm^2) put tanks 3 and 4 at about 6 cm at
+the operating point and below 25 cm while tank 2 is below 27 cm. Pump 1 (same pump model) at
+its default disturbance of 1.5 V adds 0.8 * 31.3 * (1.5 - 1.068) = 10.8 cm^3/s to tank 2: an
+input disturbance of 0.35 V on pump 2 (7.4 cm open-loop, well inside pump 2's range).
+
+Speed: `step()` is on the virtual-time hot path (>= 100 000 periods per second for the whole
+loop), so it uses plain floats and local variables, allocates one tuple (the levels) per
+call, keeps the delay line as a preallocated ring buffer of floats, and integrates with one
+explicit Euler step per call unless dt exceeds `max_substep_s` (then it substeps). Low heads
+use a linear (laminar) law below `laminar_cm` so that empty tanks stay stable.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+G_CM_S2 = 981.0
+SQRT_2G = math.sqrt(2.0 * G_CM_S2)
+TANK_HEIGHT_CM = 30.0
+
+
+@dataclass(frozen=True)
+class TankParams:
+    """Physical parameters of the simulated rig (cm, s, V). Defaults: `TankParams.matched()`."""
+
+    area_cm2: tuple[float, float, float, float] = (150.0, 150.0, 150.0, 150.0)
+    # Tank 2's slot outlet: q = slot_coeff * (h + slot_offset_cm)^1.5, cm^3/s.
+    slot_coeff: float = 0.20699
+    slot_offset_cm: float = 8.0
+    # Bottom orifices of tanks 1, 3, 4 (effective area, discharge coefficient included), cm^2.
+    orifice_cm2: tuple[float, float, float] = (0.1, 0.1, 0.1)
+    connect_cm2: float = 0.3  # connecting pipe between tanks 3 and 4
+    pump_gain: tuple[float, float] = (31.311, 31.311)  # cm^3/s per volt above the dead band
+    dead_band_v: tuple[float, float] = (1.0678, 1.0678)
+    sat_v: tuple[float, float] = (10.0, 10.0)  # no more flow above this voltage
+    dist_split: float = 0.8  # fraction of pump 1's flow that goes straight into tank 2
+    pipe_delay_s: float = 1.0
+    laminar_cm: float = 0.05  # below this head an orifice flows linearly (keeps Euler stable)
+    max_substep_s: float = 0.25
+
+    @classmethod
+    def matched(cls, k: float = 21.5, t: float = 103.0, y0_cm: float = 14.0, u0_v: float = 1.75,
+                slot_offset_cm: float = 8.0, area_cm2: float = 150.0, **changes) -> TankParams:
+        """Parameters whose small-signal model at (y0, u0) is k e^{-D s}/(t s + 1)."""
+        head = y0_cm + slot_offset_cm
+        fprime = area_cm2 / t  # d(outflow)/dh at y0, cm^2/s
+        gain = area_cm2 * k / t
+        coeff = fprime / (1.5 * math.sqrt(head))
+        dead = u0_v - head / (1.5 * k)
+        p = cls(area_cm2=(area_cm2,) * 4, slot_coeff=coeff, slot_offset_cm=slot_offset_cm,
+                pump_gain=(gain, gain), dead_band_v=(dead, dead))
+        return replace(p, **changes) if changes else p
+
+    def pump_flow(self, i: int, v: float) -> float:
+        """Pump i's (0-based) flow at voltage v, cm^3/s."""
+        x = min(v, self.sat_v[i]) - self.dead_band_v[i]
+        return self.pump_gain[i] * x if x > 0.0 else 0.0
+
+    def tank2_outflow(self, level_cm: float) -> float:
+        head = level_cm + self.slot_offset_cm
+        return self.slot_coeff * head * math.sqrt(head) if head > 0.0 else 0.0
+
+    def tank2_level_for_inflow(self, q: float) -> float:
+        """Steady tank-2 level for a total inflow q (cm^3/s)."""
+        return (q / self.slot_coeff) ** (2.0 / 3.0) - self.slot_offset_cm if q > 0 else 0.0
+
+
+def _orifice(a: float, h: float, lam: float) -> float:
+    """Torricelli outflow through an orifice of area a under head h, laminar below lam."""
+    if h <= 0.0:
+        return 0.0
+    if h < lam:
+        return a * SQRT_2G * h / math.sqrt(lam)
+    return a * SQRT_2G * math.sqrt(h)
+
+
+class CoupledTanks:
+    """The four-tank plant: `step(dt, pumps_v)` and `levels_cm()` (sim.board.Plant)."""
+
+    def __init__(self, params: TankParams | None = None, *,
+                 levels_cm: tuple[float, ...] | list[float] = (0.0, 0.0, 0.0, 0.0),
+                 pumps_v: tuple[float, float] = (0.0, 0.0)):
+        self.params = p = params or TankParams.matched()
+        self.t = 0.0
+        # Heads in the state: tank 2 is held as head2 = level + slot offset (the slot's head).
+        self._h1, self._h3, self._h4 = float(levels_cm[0]), float(levels_cm[2]), float(levels_cm[3])
+        self._head2 = max(0.0, float(levels_cm[1]) + p.slot_offset_cm)
+        # Hot-path constants.
+        a1, a2, a3, a4 = p.area_cm2
+        self._ia1, self._ia2, self._ia3, self._ia4 = 1 / a1, 1 / a2, 1 / a3, 1 / a4
+        lam = p.laminar_cm
+        self._lam = lam
+        self._k1, self._k3, self._k4 = (a * SQRT_2G for a in p.orifice_cm2)
+        self._kc = p.connect_cm2 * SQRT_2G
+        self._lin = 1.0 / math.sqrt(lam)  # sqrt(h) ~ h / sqrt(lam) below lam
+        self._c2 = p.slot_coeff
+        self._z2 = p.slot_offset_cm
+        self._g1, self._g2 = p.pump_gain
+        self._d1, self._d2 = p.dead_band_v
+        self._s1, self._s2 = p.sat_v
+        self._split = p.dist_split
+        self._top2 = TANK_HEIGHT_CM + p.slot_offset_cm
+        # Delay line: a ring of (segment start time, flow) pairs, oldest first. A segment holds
+        # from its start time to the next one's; the pipe is initially full of the flow
+        # pumps_v[1] gives (as if it had run forever).
+        self._delay = float(p.pipe_delay_s)
+        n = 1024
+        self._mask = n - 1
+        q0 = p.pump_flow(1, pumps_v[1])
+        self._rt = [-math.inf] * n
+        self._ru = [q0] * n
+        self._w = 1  # next write index; [0] holds the initial segment
+        self._r = 0  # oldest segment that may still be needed
+        self._levels = (0.0, 0.0, 0.0, 0.0)
+        self._update_levels()
+
+    # ------------------------------------------------------------------ sim.board.Plant
+    def levels_cm(self) -> tuple[float, float, float, float]:
+        return self._levels
+
+    def step(self, dt: float, pumps_v: tuple[float, float] | list[float]) -> None:
+        if dt <= 0.0:
+            return
+        # Pump flows (dead band, saturation).
+        v1 = pumps_v[0]
+        v2 = pumps_v[1]
+        x = (v1 if v1 < self._s1 else self._s1) - self._d1
+        q1 = self._g1 * x if x > 0.0 else 0.0
+        x = (v2 if v2 < self._s2 else self._s2) - self._d2
+        q2 = self._g2 * x if x > 0.0 else 0.0
+        # Delay line: record this step's pump-2 flow, read the average delayed flow over
+        # [t - D, t - D + dt].
+        t = self.t
+        rt = self._rt
+        ru = self._ru
+        mask = self._mask
+        w = self._w
+        if ru[(w - 1) & mask] != q2:  # a new segment only when the flow changes
+            rt[w] = t
+            ru[w] = q2
+            w = (w + 1) & mask
+            self._w = w
+            if w == self._r:  # ring full: drop the oldest segment (long past the delay)
+                self._r = (self._r + 1) & mask
+        a = t - self._delay
+        b = a + dt
+        r = self._r
+        last = (w - 1) & mask
+        while r != last and rt[(r + 1) & mask] <= a:
+            r = (r + 1) & mask
+        self._r = r
+        nxt = rt[(r + 1) & mask] if r != last else math.inf
+        if nxt >= b:
+            qd = ru[r]
+        else:  # the interval spans segment boundaries: exact average
+            acc = ru[r] * (nxt - a)
+            lo = nxt
+            i = (r + 1) & mask
+            while True:
+                hi = rt[(i + 1) & mask] if i != last else math.inf
+                if hi >= b:
+                    acc += ru[i] * (b - lo)
+                    break
+                acc += ru[i] * (hi - lo)
+                lo = hi
+                i = (i + 1) & mask
+            qd = acc / dt
+        qin2 = qd + self._split * q1
+        qin1 = q1 - self._split * q1
+        # Tanks: explicit Euler, substepped only when dt is larger than a stable step.
+        n = 1
+        h = dt
+        if dt > self.params.max_substep_s:
+            n = int(math.ceil(dt / self.params.max_substep_s))
+            h = dt / n
+        h1, head2, h3, h4 = self._h1, self._head2, self._h3, self._h4
+        lam, lin = self._lam, self._lin
+        k1, k3, k4, kc, c2 = self._k1, self._k3, self._k4, self._kc, self._c2
+        top = TANK_HEIGHT_CM
+        top2 = self._top2
+        for _ in range(n):
+            o1 = 0.0 if h1 <= 0.0 else k1 * (h1 * lin if h1 < lam else math.sqrt(h1))
+            o2 = c2 * head2 * math.sqrt(head2) if head2 > 0.0 else 0.0
+            o3 = 0.0 if h3 <= 0.0 else k3 * (h3 * lin if h3 < lam else math.sqrt(h3))
+            o4 = 0.0 if h4 <= 0.0 else k4 * (h4 * lin if h4 < lam else math.sqrt(h4))
+            d = h4 - h3  # connecting pipe, positive from tank 4 to tank 3
+            if d >= 0.0:
+                c = kc * (d * lin if d < lam else math.sqrt(d))
+            else:
+                c = -kc * (-d * lin if -d < lam else math.sqrt(-d))
+            h1 += h * (qin1 - o1) * self._ia1
+            head2 += h * (qin2 - o2) * self._ia2
+            h3 += h * (o1 + c - o3) * self._ia3
+            h4 += h * (o2 - c - o4) * self._ia4
+            # Never below empty; above the rim the water spills over.
+            if h1 < 0.0:
+                h1 = 0.0
+            elif h1 > top:
+                h1 = top
+            if head2 < 0.0:
+                head2 = 0.0
+            elif head2 > top2:
+                head2 = top2
+            if h3 < 0.0:
+                h3 = 0.0
+            elif h3 > top:
+                h3 = top
+            if h4 < 0.0:
+                h4 = 0.0
+            elif h4 > top:
+                h4 = top
+        self._h1, self._head2, self._h3, self._h4 = h1, head2, h3, h4
+        self.t = t + dt
+        l2 = head2 - self._z2
+        self._levels = (h1, l2 if l2 > 0.0 else 0.0, h3, h4)
+
+    # ------------------------------------------------------------------ helpers
+    def _update_levels(self) -> None:
+        l2 = self._head2 - self._z2
+        self._levels = (self._h1, l2 if l2 > 0.0 else 0.0, self._h3, self._h4)
+
+    @classmethod
+    def at_steady_state(cls, pumps_v: tuple[float, float],
+                        params: TankParams | None = None) -> CoupledTanks:
+        """A plant that has run at these pump voltages forever (all four tanks settled)."""
+        p = params or TankParams.matched()
+        levels = steady_levels(p, pumps_v)
+        return cls(p, levels_cm=levels, pumps_v=pumps_v)
+
+    @classmethod
+    def from_config(cls, cfg) -> CoupledTanks:
+        """From a rig.config.Config: the rig's fixed parameters, the transport delay from
+        plant.pipe_delay_s and the initial levels from plant.initial_level_cm."""
+        p = replace(TankParams(), pipe_delay_s=cfg.plant.pipe_delay_s)
+        return cls(p, levels_cm=tuple(cfg.plant.initial_level_cm))
+
+
+def steady_levels(p: TankParams, pumps_v: tuple[float, float]) -> tuple[float, float, float, float]:
+    """The four steady levels for constant pump voltages (closed form + a 1-D solve).
+
+    Levels above the rim are reported as computed (the plant itself would spill).
+    """
+    q1 = p.pump_flow(0, pumps_v[0])
+    q2 = p.pump_flow(1, pumps_v[1])
+    qin2 = q2 + p.dist_split * q1
+    qin1 = q1 - p.dist_split * q1
+    lam = p.laminar_cm
+
+    def inv_orifice(a: float, q: float) -> float:
+        if q <= 0.0:
+            return 0.0
+        h = (q / (a * SQRT_2G)) ** 2
+        return h if h >= lam else q * math.sqrt(lam) / (a * SQRT_2G)
+
+    l1 = inv_orifice(p.orifice_cm2[0], qin1)
+    l2 = p.tank2_level_for_inflow(qin2)
+    o2 = qin2
+    # Tanks 3 and 4: o1 + c = o3(h3), o2 - c = o4(h4), c = conn(h4 - h3). Solve for h3 by
+    # bisection on the total balance (o3(h3) + o4(h4(h3)) = o1 + o2, monotone in h3).
+    o1 = qin1
+    a3, a4 = p.orifice_cm2[1], p.orifice_cm2[2]
+
+    def h4_of(h3: float) -> float:
+        need = _orifice(a3, h3, lam) - o1  # flow from tank 4 into tank 3 through the pipe
+        d = inv_orifice(p.connect_cm2, abs(need))
+        return h3 + d if need >= 0 else h3 - d
+
+    def excess(h3: float) -> float:
+        h4 = h4_of(h3)
+        return _orifice(a3, h3, lam) + _orifice(a4, max(h4, 0.0), lam) - (o1 + o2)
+
+    lo, hi = 0.0, 1.0
+    while excess(hi) < 0 and hi < 1e6:
+        hi *= 2
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if excess(mid) < 0:
+            lo = mid
+        else:
+            hi = mid
+    h3 = 0.5 * (lo + hi)
+    return (l1, l2, h3, max(h4_of(h3), 0.0))

@@ -64,6 +64,7 @@ import signal
 import threading
 import time
 from array import array
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -140,6 +141,8 @@ class ControlLoop:
         self._cycle = 0  # period index since the loop was created
         self._stop: str | None = None
         self._events: list[dict] = []
+        # called with t_s about once per second of run time (between periods; keep it short)
+        self.progress: Callable[[float], None] | None = None
 
     # ------------------------------------------------------------------ public
     def stop(self, reason: str = "interrupted") -> None:
@@ -228,6 +231,9 @@ class ControlLoop:
         ao = self._ao
         link_failure = sup.link_failure
         step = policy.step
+        progress = self.progress
+        prog_every = max(1, int(round(1.0 / h)))
+        next_prog = prog_every if progress is not None else n_total + 1
         started = policy_started = False
         missed_total = 0
         missed = 0
@@ -316,6 +322,9 @@ class ControlLoop:
             if self._stop is not None:
                 self._cycle = cycle0 + k
                 return None, self._stop, k, missed_total
+            if k >= next_prog:
+                next_prog = k + prog_every
+                progress(t_s)
             deadline = t0 + k * h
         self._cycle = cycle0 + k
         return None, "duration", min(k, n_total), missed_total

@@ -1,0 +1,185 @@
+"""rig bench loop: the hard-timed loop's lateness, against a naive sleep loop, same work.
+
+The device is the `sim` backend free-running in the loop's own process (the nonlinear tanks
+plant follows the wall clock). Why this one: it costs a few microseconds per exchange and has
+no link of its own, so the figures are the loop's (wake-up lateness, skipped periods, drift)
+and not a pseudo-terminal's or a CAN bus's round trip; `rig bench serial` / `rig bench can`
+measure the links. Recording to MCAP and the live Rerun stream run in the recorder process
+(rig.record), fed by the shared-memory ring, exactly as in `rig run`.
+
+Both loops do the same work per period (exchange, MUDE step, row, push); the naive one
+sleeps `period` after the work. Lateness: hard loop = wake-up minus the absolute deadline;
+naive loop = wake-up minus the end of the requested sleep (the sleep's own overshoot).
+drift_us = how far behind the ideal schedule the last period started; missed = periods
+skipped (hard loop) or lost against the schedule (naive loop: drift / period).
+Host stalls (lateness over 300 us) are listed, not hidden: this VM's host stalls the guest
+for 0.4-1.6 ms now and then and no guest setting prevents it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import tempfile
+import time
+
+HELP = "hard-timed loop lateness vs a naive sleep loop (with recording + live)"
+STALL_US = 300.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from rig.commands.common import add_config_options
+
+    p.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz (default 1000)")
+    p.add_argument("--duration", type=float, default=10.0, help="hard loop run, s (default 10)")
+    p.add_argument("--naive-duration", type=float, default=None,
+                   help="naive loop run, s (default: min(duration, 10))")
+    p.add_argument("--spin-us", type=float, default=None,
+                   help="sleep until this long before the deadline, then spin "
+                   "(default: loop.spin_us)")
+    p.add_argument("--no-record", action="store_true", help="no MCAP recording (MemorySink)")
+    p.add_argument("--no-live", action="store_true", help="record, but no live Rerun stream")
+    p.add_argument("--live-url", default="",
+                   help="stream to this Rerun gRPC URL (default: the recorder's own live sink)")
+    p.add_argument("--keep", metavar="DIR", help="keep the recording in DIR")
+    add_config_options(p)
+
+
+def bench_policy(cfg, h: float):
+    """MUDE with the paper's tuned coupled-tanks model at this sample time, set-point y0."""
+    from rig.mude import MudeDesign
+    from rig.policy import MudePolicy, Profile
+
+    d = MudeDesign(k=21.4984, T=102.8139, tau=1.0001, beta=43.9854, Tm=1.0001, lam=1.0, h=h)
+    c = cfg.controller
+    return MudePolicy.from_design(d, u0=cfg.operating_point.u0_v, y0=cfg.operating_point.y0_cm,
+                                  u_min=c.u_min_v, u_max=c.u_max_v,
+                                  setpoint=Profile.constant(cfg.operating_point.y0_cm),
+                                  cv=cfg.channels.cv_tank - 1, mv=cfg.channels.mv_pump - 1)
+
+
+def _stats(lat_us, h: float) -> dict:
+    import numpy as np
+
+    lat = np.asarray(lat_us, dtype=float)
+    if not len(lat):
+        return {"p50": math.nan, "p99": math.nan, "p999": math.nan, "max": math.nan}
+    return {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+            "p999": float(np.percentile(lat, 99.9)), "max": float(lat.max())}
+
+
+def naive_loop(daq, cal, policy, sink, h: float, duration_s: float) -> dict:
+    """time.sleep(h) after the work: what the hard loop is compared with."""
+    import numpy as np
+
+    from rig.sample import N_FIELDS
+
+    n = max(2, int(round(duration_s / h)))
+    lat = np.empty(n)
+    starts = np.empty(n)
+    row = [0.0] * N_FIELDS
+    ao = [0, 0]
+    now = time.monotonic
+    sleep = time.sleep
+    t_wake = now()
+    for k in range(n):
+        starts[k] = t_wake
+        raw = daq.exchange(ao)
+        reading = cal.reading(raw)
+        if k == 0:
+            policy.start(reading)
+        cmd = policy.step(k * h, reading)
+        ao = list(cal.pump_counts(cmd.pumps_v))
+        row[0] = k * h
+        row[1] = k
+        sink.push(row)
+        t_sleep = now()
+        sleep(h)
+        t_wake = now()
+        lat[k] = (t_wake - (t_sleep + h)) * 1e6
+    elapsed = starts[-1] - starts[0]
+    drift = elapsed - (n - 1) * h
+    return {"rate_hz": (n - 1) / elapsed, "cycles": n, "lateness_us": _stats(lat, h),
+            "missed": int(max(0.0, drift) // h), "drift_us": drift * 1e6,
+            "duration_s": float(elapsed)}
+
+
+def run(args: argparse.Namespace):
+    import numpy as np
+
+    from drivers.base import daq_from_config
+    from drivers.calibration import Calibration
+    from rig.clock import WallClock
+    from rig.commands.common import resolve_config
+    from rig.loop import ControlLoop
+    from rig.sink import MemorySink
+
+    if not args.rate > 0:
+        raise ValueError("--rate must be > 0")
+    h = 1.0 / args.rate
+    cfg = resolve_config(args, {"loop.period_s": h, "daq.backend": "sim"})
+    spin_us = cfg.loop.spin_us if args.spin_us is None else args.spin_us
+    cal = Calibration.from_config(cfg.calibration)
+    naive_s = args.naive_duration if args.naive_duration is not None else min(args.duration, 10)
+
+    with contextlib.ExitStack() as stack:
+        out_dir = args.keep or stack.enter_context(tempfile.TemporaryDirectory(prefix="rigbench"))
+        daq = daq_from_config(cfg, realtime=True)
+        info = daq.open()
+        stack.callback(daq.close)
+        if args.no_record:
+            sink = MemorySink()
+        else:
+            from rig.record import Recorder
+
+            live = not args.no_live
+            sink = Recorder.start(out_dir, "bench_loop", cfg=cfg, device=info, live=live,
+                                  live_url=args.live_url if live else "")
+            time.sleep(1.0)  # let the recorder process (and its live sink) start up first
+        loop = ControlLoop(daq, cal, cfg, clock=WallClock(spin_s=spin_us * 1e-6), sink=sink)
+        res = loop.run(bench_policy(cfg, h), duration_s=args.duration)
+        lat = res.columns["lateness_us"]
+        wall = res.columns["wall_ns"]
+        cyc = res.columns["cycle"]
+        t = res.timing
+        stalls = [{"t_s": float(ts), "lateness_us": float(v)}
+                  for ts, v in zip(res.columns["t_s"], lat, strict=True) if v > STALL_US]
+        span = (wall[-1] - wall[0]) * 1e-9 if len(wall) > 1 else math.nan
+        drift_us = ((wall[-1] - wall[0]) * 1e-3 - (cyc[-1] - cyc[0]) * h * 1e6
+                    if len(wall) > 1 else math.nan)
+        hard = {
+            "target_hz": args.rate, "rate_hz": (len(wall) - 1) / span if span else math.nan,
+            "cycles": t["cycles"], "executed": res.n_periods,
+            "lateness_us": {k: t["lateness_us"][k] for k in ("p50", "p99", "p999", "max")},
+            "missed": t["missed"], "missed_per_10k": 1e4 * t["missed"] / max(1, t["cycles"]),
+            "drift_us": float(drift_us), "compute_us": t["compute_us"], "rtt_us": t["rtt_us"],
+            "stalls": stalls[:50], "n_stalls": len(stalls), "reason": res.reason,
+            "realtime": loop.realtime.granted if loop.realtime else {},
+            "spin_us": spin_us, "duration_s": args.duration,
+        }
+        naive = naive_loop(daq, cal, bench_policy(cfg, h), sink, h, naive_s)
+        rec = {}
+        if not args.no_record:
+            rec = sink.close()
+    result = {**hard, "recording": not args.no_record, "live": not (args.no_record or args.no_live),
+              "recorder": rec, "device": "sim backend, free-running, in process",
+              "naive": naive}
+    lines = [f"rig bench loop: {args.rate:g} Hz, {args.duration:g} s hard loop, "
+             f"{naive_s:g} s naive loop; recording {'on' if result['recording'] else 'off'}, "
+             f"live {'on' if result['live'] else 'off'}; spin {spin_us:g} us; "
+             f"real-time {hard['realtime']}"]
+    for name, r in (("hard ", hard), ("naive", naive)):
+        la = r["lateness_us"]
+        lines.append(f"  {name}: {r['rate_hz']:.2f} Hz, {r['cycles']} cycles, lateness p50 "
+                     f"{la['p50']:.1f} p99 {la['p99']:.1f} p99.9 {la['p999']:.1f} max "
+                     f"{la['max']:.1f} us, missed {r['missed']}, drift {r['drift_us']:.0f} us")
+    if stalls:
+        worst = sorted(stalls, key=lambda s: -s["lateness_us"])[:5]
+        lines.append(f"  host stalls over {STALL_US:g} us: {len(stalls)} (worst: "
+                     + ", ".join(f"{s['lateness_us']:.0f} us at {s['t_s']:.1f} s" for s in worst)
+                     + ")")
+    lines.append(f"  compute p99 {hard['compute_us']['p99']:.1f} us, rtt p99 "
+                 f"{hard['rtt_us']['p99']:.1f} us; recorder dropped {rec.get('dropped', 0)}")
+    del np
+    return result, "\n".join(lines)

@@ -124,7 +124,8 @@ class LoopConfig:
 class OperatingPointConfig:
     """The operating point the controller works around (deviation variables)."""
 
-    y0_cm: float = _f(15.0, "tank-2 level at the operating point, cm", lo=0.5, hi=28.0)
+    y0_cm: float = _f(14.0, "tank-2 level at the operating point, cm (the simulated rig's "
+                      "level at u0_v)", lo=0.5, hi=28.0)
     u0_v: float = _f(1.75, "pump-2 voltage at the start of the identification step, V", lo=0.0,
                      hi=48.0)
     step_v: float = _f(0.6, "identification step of pump 2, V (paper: 1.75 V -> 2.35 V)",
@@ -191,7 +192,8 @@ class TuningConfig:
     min_rs_margin: float = _f(0.0, "smallest robust-stability margin allowed on the rig "
                               "(-inf = report only)", lo=-1e9)
     retries: int = _f(2, "retries of an experiment after a transient fault", lo=0, hi=10)
-    disturbance_v: float = _f(1.0, "evaluation input disturbance on the disturbance pump, V",
+    disturbance_v: float = _f(1.5, "evaluation input disturbance on the disturbance pump, V "
+                              "(sim: 1.5 V on pump 1 = 0.35 V on pump 2)",
                               lo=-12.0, hi=12.0)
     excitation_period_s: float = _f(100.0, "period of the square-wave IFT excitation, s",
                                     lo=0.0, lo_open=True)

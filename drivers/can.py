@@ -248,16 +248,13 @@ class CanDAQ(DAQ):
         return bool(status & Status.WDT_TRIPPED) and not status & Status.ESTOP
 
     def _transact(self, a0: int, a1: int, flags: int) -> RawReading:
-        if not self._is_open and self._link != "closed":
+        if self._link == "closed":
             raise DAQError("the CAN DAQ is not open")
         if self._bus is None:
-            if self._link == "closed":
-                raise DAQError("the CAN DAQ is not open")
             self._reopen_bus()
         t0 = time.monotonic()
         self.stats.requests += 1
-        self._drain()
-        self._supervise(t0)
+        self._before(t0)
         deadline = t0 + self.exchange_timeout_s
         kinds = []
         for attempt in range(2):
@@ -274,6 +271,7 @@ class CanDAQ(DAQ):
                 return self._attempt(a0, a1, flags, end)
             except _Fail as f:
                 kinds.append(f.kind)
+        self._after_failure(time.monotonic())
         what = ", then ".join(kinds)
         if "timeout" in kinds or "bus" in kinds:
             raise DeviceSilent(f"TankDAQ {self._where()} gave no intact answer within "
@@ -397,6 +395,12 @@ class CanDAQ(DAQ):
         elif msg.arbitration_id == self.ids.levels:
             self.stats.stale_frames += 1
         elif msg.arbitration_id == self.ids.status:
+            try:
+                codec.decode_status(msg.data)
+            except (codec.CrcError, codec.FrameError):
+                self.stats.crc_errors += 1
+                self._event("crc_error", "STATUS crc8 mismatch (outside an exchange)")
+                return
             self.stats.seq_mismatches += 1
             self._event("stale", "STATUS arrived outside an exchange (a late answer)")
 
@@ -440,36 +444,47 @@ class CanDAQ(DAQ):
         return self._t_device
 
     # ------------------------------------------------------------------ supervision
-    def _supervise(self, now: float) -> None:
+    # Supervision runs around the attempts, not before them: the attempt's receive loop reads
+    # every frame queued since the last call (heartbeats included, FIFO before the answers),
+    # so no separate drain is needed on the good path. That matters on interfaces where a
+    # non-blocking receive is not cheap (python-can's slcan waits its 1 ms serial timeout).
+    def _before(self, now: float) -> None:
         if self._bus_failures >= 3:
             self._reopen_bus()
-        if self._link == "up":
-            silent = now - self._last_hb
-            if silent > self.heartbeat_timeout_s:
-                self._link = "lost"
-                self._lost_at = self._last_hb
-                self.stats.heartbeat_losses += 1
-                self._event("heartbeat_lost", f"no heartbeat from {self._where()} for "
-                            f"{silent:.2f} s", silent_s=silent)
-                raise LinkLost(f"TankDAQ {self._where()} lost: no heartbeat for "
-                               f"{silent:.2f} s (its watchdog zeroes the pumps)")
-            if self._node_state != codec.STATE_OPERATIONAL:
-                self._link = "lost"  # reset or power-cycled behind our back
-                self._lost_at = self._last_hb - 1e-9
         if self._link == "lost":
+            self._drain()
             if self._last_hb <= self._lost_at:
                 raise LinkLost(f"TankDAQ {self._where()} lost "
                                f"{now - self._lost_at:.2f} s ago; waiting for its heartbeat")
-            state = self._node_state
-            if state != codec.STATE_OPERATIONAL:
-                self._nmt(codec.NMT_START)
-            self._link = "up"
-            self.stats.reconnects += 1
-            self._event("reconnected", f"{self._where()} is back "
-                        f"({codec.STATE_NAMES.get(state or 0, '?')}); NMT start sent",
-                        state=state)
-            if self.auto_clear == "reconnect":
-                self._clear_next = True
+            self._restart("is back")
+        elif self._node_state != codec.STATE_OPERATIONAL:
+            self._restart("left operational state (reset or power cycle)")
+
+    def _after_failure(self, now: float) -> None:
+        """An exchange failed: is the node gone (heartbeat) or out of operational state?"""
+        silent = now - self._last_hb
+        if silent > self.heartbeat_timeout_s:
+            self._link = "lost"
+            self._lost_at = self._last_hb
+            self.stats.heartbeat_losses += 1
+            self._event("heartbeat_lost", f"no heartbeat from {self._where()} for "
+                        f"{silent:.2f} s", silent_s=silent)
+            raise LinkLost(f"TankDAQ {self._where()} lost: no heartbeat for "
+                           f"{silent:.2f} s (its watchdog zeroes the pumps)")
+        if self._node_state != codec.STATE_OPERATIONAL:
+            self._restart("left operational state (reset or power cycle)")
+
+    def _restart(self, why: str) -> None:
+        state = self._node_state
+        if state != codec.STATE_OPERATIONAL:
+            self._nmt(codec.NMT_START)
+            self._node_state = codec.STATE_OPERATIONAL  # until a heartbeat says otherwise
+        self._link = "up"
+        self.stats.reconnects += 1
+        self._event("reconnected", f"{self._where()} {why} "
+                    f"({codec.STATE_NAMES.get(state or 0, '?')}); NMT start sent", state=state)
+        if self.auto_clear == "reconnect":
+            self._clear_next = True
 
     def _reopen_bus(self) -> None:
         self._event("bus_reopen", f"reopening {self.interface} channel {self.channel!r} "

@@ -124,6 +124,7 @@ class LinkStats:
     reconnects: int = 0
     bus_errors: int = 0
     heartbeat_losses: int = 0
+    protocol_errors: int = 0  # answers that framed and passed CRC but broke the spec
 
     def as_dict(self) -> dict:
         return asdict(self)

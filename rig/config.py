@@ -48,6 +48,9 @@ class SerialConfig:
     baud: int = _f(115200, "baud rate", choices=(115200, 230400, 460800, 921600))
     watchdog_ms: int = _f(500, "device watchdog timeout set on open (0 disables)", lo=0, hi=65535)
     reconnect_s: float = _f(10.0, "give up reconnecting after this long", lo=0.0)
+    latency_ms: float = _f(2.0, "allowance for USB/driver latency added to the wire time of each "
+                           "request (FTDI adapters: their latency timer, often 16)", lo=0.0,
+                           hi=1000.0)
 
 
 @dataclass(frozen=True)

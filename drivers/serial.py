@@ -1,0 +1,532 @@
+"""TankDAQ-S serial backend (specs/tankdaq-serial.md) over pyserial: any port or pyserial URL.
+
+What the driver guarantees:
+- Every answer is framed, CRC-checked, matched by SEQ and type, size-checked, and then checked
+  against the spec's invariants (status bits, ADC range, ao_applied is either what was asked
+  or 0, OUTPUT_CLAMPED exactly when it differs, 0 while a fault forces it): a reading that
+  fails any check is never returned, the attempt counts as failed.
+- An EXCHANGE attempt waits at most `request_timeout_s`: the bytes of request and answer on
+  the wire at the configured baud plus `latency_s`, capped at half the period so that the
+  one allowed retry still fits in the period. `exchange()` therefore returns or raises
+  within `exchange_timeout_s` <= the period.
+- Anomalies are counted in `self.stats` and each one is also a `LinkEvent` (poll_events()).
+- On open: HELLO (protocol 1, 4 inputs, 2 outputs), latched faults cleared (the operator
+  starting a session is the one clearing them), SET_WATCHDOG from the config.
+- When the port vanishes (USB unplug) the exchange in progress raises LinkLost at once; later
+  exchanges try to reopen the same path with back-off (raising LinkLost quickly meanwhile)
+  until it is back, for at most `reconnect_s`. After a reconnect the same device must answer
+  HELLO, the watchdog is set again, and a WDT_TRIPPED latched while away is cleared (an
+  ESTOP latch never is: someone asked for it).
+- close(): outputs to 0 (best effort), then the port is released. `safe_stop()` (base class)
+  is the ESTOP-on-fault path: outputs to 0 and ESTOP latched.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from typing import Any
+
+import serial as pyserial
+
+from drivers import serial_codec as sc
+from drivers.base import (
+    DAQ,
+    DAQError,
+    DeviceFault,
+    DeviceInfo,
+    DeviceNack,
+    DeviceSilent,
+    LinkLost,
+    PortAbsent,
+    ProtocolError,
+    RawReading,
+    Status,
+)
+
+BITS_PER_BYTE = 10  # 8N1: start + 8 data + stop
+LATCHED = Status.WDT_TRIPPED | Status.ESTOP
+FORCES_ZERO = Status.WDT_TRIPPED | Status.ESTOP | Status.HIGH_LEVEL
+
+
+class _AttemptFailed(Exception):
+    """One request attempt failed in a way a retry may cure (timeout, CRC, NACK 1, bad answer)."""
+
+    def __init__(self, error: DAQError):
+        super().__init__(str(error))
+        self.error = error
+
+
+def wire_time_s(n_bytes: int, baud: int) -> float:
+    return n_bytes * BITS_PER_BYTE / baud
+
+
+class SerialDAQ(DAQ):
+    """A TankDAQ-S on a serial port. `SerialDAQ(port="/dev/ttyACM0")`, then open()."""
+
+    backend = "serial"
+
+    def __init__(self, port: str = "", baud: int = 115200, *, period_s: float = 0.1,
+                 watchdog_ms: int = 500, reconnect_s: float = 10.0, latency_s: float = 0.002,
+                 control_timeout_s: float = 0.1, backoff_s: tuple[float, float] = (0.05, 0.5)):
+        super().__init__()
+        self.port = str(port)
+        self.baud = int(baud)
+        self.period_s = float(period_s)
+        self.watchdog_ms = int(watchdog_ms)
+        self.reconnect_s = float(reconnect_s)
+        self.latency_s = float(latency_s)
+        self.control_timeout_s = float(control_timeout_s)
+        self.backoff_s = backoff_s
+        self._ser: Any = None
+        self._dec = sc.FrameDecoder()
+        self._seq = 0
+        self._info: DeviceInfo | None = None
+        self._n_ai, self._n_ao, self._adc_max = 4, 2, 4095
+        self._ans_frame_len = sc.OVERHEAD + sc.exchange_answer_size(4, 2)
+        self.request_timeout_s = 0.0
+        self.exchange_timeout_s = 0.0
+        self._wire_s = 0.0
+        self._status: int | None = None
+        # device clock unwrapping
+        self._t_last_us: int | None = None
+        self._t_device_s = 0.0
+        self._t_last_host = 0.0
+        # link loss / reconnect
+        self._lost_at: float | None = None
+        self._next_attempt = 0.0
+        self._backoff = backoff_s[0]
+        self._attempts_since_loss = 0
+
+    @classmethod
+    def from_config(cls, cfg: Any, *, realtime: bool = False) -> SerialDAQ:
+        s = cfg.daq.serial
+        return cls(port=s.port, baud=s.baud, period_s=cfg.loop.period_s,
+                   watchdog_ms=s.watchdog_ms, reconnect_s=s.reconnect_s,
+                   latency_s=getattr(s, "latency_ms", 2.0) / 1000.0)
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> DeviceInfo:
+        if self._is_open:
+            return self.describe()
+        if not self.port:
+            raise PortAbsent("no serial port given: set daq.serial.port in rig.toml or pass "
+                             "--port (a device path such as /dev/ttyACM0, or a pyserial URL)")
+        self._open_port()
+        try:
+            info = self._handshake(first=True)
+        except BaseException:
+            self._close_port()
+            raise
+        self._info = info
+        self._is_open = True
+        self._lost_at = None
+        return info
+
+    def close(self) -> None:
+        if not self._is_open:
+            return
+        self._is_open = False
+        if self._ser is not None:
+            try:
+                self._exchange_once((0,) * self._n_ao, self.request_timeout_s)
+            except Exception as e:  # noqa: BLE001 - close must not raise
+                self._event("close", f"could not zero the outputs on close: {e}")
+        self._close_port()
+
+    def describe(self) -> DeviceInfo:
+        if self._info is None:
+            raise DAQError("serial DAQ is not open: call open() first")
+        return self._info
+
+    # ------------------------------------------------------------------ periodic traffic
+    def exchange(self, ao: tuple[int, ...] | list[int]) -> RawReading:
+        if not self._is_open:
+            raise DAQError("serial DAQ is not open: call open() first")
+        ao = tuple(int(v) for v in ao)
+        if len(ao) != self._n_ao:
+            raise ValueError(f"exchange needs {self._n_ao} output values, got {len(ao)}")
+        self._ensure_link()
+        t0 = time.monotonic()
+        budget_end = t0 + self.exchange_timeout_s
+        failure: DAQError | None = None
+        timeout = self.request_timeout_s
+        for attempt in range(2):
+            if attempt:
+                timeout = min(self.request_timeout_s, budget_end - time.monotonic())
+                if timeout < self._wire_s:
+                    break  # no time left in this period for a retry
+                self.stats.retries += 1
+                self._event("retry", f"retrying EXCHANGE after: {failure}")
+            try:
+                return self._exchange_once(ao, timeout)
+            except _AttemptFailed as e:
+                failure = e.error
+        assert failure is not None
+        raise failure
+
+    # ------------------------------------------------------------------ faults and control
+    def estop(self) -> int:
+        status = sc.unpack_status(self._control(sc.ESTOP).payload)
+        self._note_status(status)
+        return status
+
+    def clear_faults(self) -> int:
+        status = sc.unpack_status(self._control(sc.CLEAR_FAULTS).payload)
+        self._note_status(status)
+        return status
+
+    def set_watchdog(self, timeout_ms: int) -> None:
+        self._control(sc.SET_WATCHDOG, sc.pack_set_watchdog(timeout_ms))
+        self.watchdog_ms = timeout_ms
+
+    def read_status(self) -> sc.StatusReport:
+        return sc.unpack_read_status(self._control(sc.READ_STATUS).payload)
+
+    def request(self, ftype: int, payload: bytes = b"", timeout_s: float | None = None) -> sc.Frame:
+        """One raw request, for commissioning and tests: returns the answer frame or raises
+        DeviceNack / DeviceSilent / ProtocolError / LinkLost (no retry)."""
+        self._ensure_link()
+        try:
+            return self._transact(ftype, payload, timeout_s or self.control_timeout_s)
+        except _AttemptFailed as e:
+            raise e.error from None
+
+    # ------------------------------------------------------------------ internals: port
+    def _open_port(self) -> None:
+        try:
+            self._ser = pyserial.serial_for_url(
+                self.port, baudrate=self.baud, bytesize=8, parity="N", stopbits=1,
+                timeout=self.control_timeout_s, write_timeout=self.control_timeout_s,
+                xonxoff=False, rtscts=False, dsrdtr=False)
+        except (pyserial.SerialException, OSError, ValueError) as e:
+            self._ser = None
+            raise PortAbsent(f"serial port {self.port}: cannot open ({_reason(e)}); check "
+                             "the cable and daq.serial.port / --port") from None
+        self._timeout_set = self.control_timeout_s
+        with contextlib.suppress(pyserial.SerialException, OSError):
+            self._ser.reset_input_buffer()
+        self._dec = sc.FrameDecoder()
+
+    def _close_port(self) -> None:
+        ser, self._ser = self._ser, None
+        if ser is not None:
+            with contextlib.suppress(Exception):  # the port may already be gone
+                ser.close()
+
+    def _link_lost(self, e: BaseException) -> LinkLost:
+        self._close_port()
+        now = time.monotonic()
+        self._lost_at = now
+        self._backoff = self.backoff_s[0]
+        self._next_attempt = now + self._backoff
+        self._attempts_since_loss = 0
+        msg = (f"serial link to {self.port} lost ({_reason(e)}); the device watchdog "
+               f"({self.watchdog_ms} ms) will stop the pumps; reconnecting")
+        self._event("link_lost", msg, port=self.port)
+        return LinkLost(msg)
+
+    def _ensure_link(self) -> None:
+        if self._ser is not None:
+            return
+        now = time.monotonic()
+        lost_at = self._lost_at if self._lost_at is not None else now
+        away = now - lost_at
+        if away > self.reconnect_s:
+            raise LinkLost(f"serial link to {self.port} lost {away:.1f} s ago and did not come "
+                           f"back within {self.reconnect_s:g} s; check the cable and restart")
+        if now < self._next_attempt:
+            raise LinkLost(f"serial link to {self.port} lost {away:.2f} s ago; reconnecting "
+                           f"(next attempt in {self._next_attempt - now:.2f} s)")
+        self._attempts_since_loss += 1
+        try:
+            self._open_port()
+            self._handshake(first=False)
+        except LinkLost:
+            raise
+        except DAQError as e:
+            self._close_port()
+            self._backoff = min(self._backoff * 2, self.backoff_s[1])
+            self._next_attempt = time.monotonic() + self._backoff
+            if isinstance(e, ProtocolError) and "different device" in str(e):
+                raise
+            raise LinkLost(f"serial link to {self.port} lost {away:.2f} s ago; reconnect "
+                           f"attempt {self._attempts_since_loss} failed ({e})") from None
+        self.stats.reconnects += 1
+        self._event("reconnected", f"serial link to {self.port} back after {away:.2f} s "
+                    f"({self._attempts_since_loss} attempts)", away_s=away)
+        self._lost_at = None
+
+    # ------------------------------------------------------------------ internals: protocol
+    def _handshake(self, *, first: bool) -> DeviceInfo:
+        hello = self._hello()
+        if hello.proto != sc.PROTO_VERSION:
+            raise ProtocolError(f"device on {self.port} speaks TankDAQ serial protocol "
+                                f"{hello.proto}; this driver speaks {sc.PROTO_VERSION}")
+        if hello.n_ai != 4 or hello.n_ao != 2:
+            raise ProtocolError(f"device on {self.port} has {hello.n_ai} inputs and "
+                                f"{hello.n_ao} outputs; the rig needs 4 and 2")
+        if not first and self._info is not None and hello.device_id != self._info.device_id:
+            # Another board at the same path: never drive it with this session's commands.
+            with contextlib.suppress(DAQError):
+                self._control(sc.ESTOP)
+            raise ProtocolError(f"a different device (id {hello.device_id:#010x}, expected "
+                                f"{self._info.device_id:#010x}) appeared on {self.port}; "
+                                "it was ESTOPped; restart to use it")
+        self._n_ai, self._n_ao = hello.n_ai, hello.n_ao
+        self._adc_max = (1 << hello.adc_bits) - 1
+        self._ans_frame_len = sc.OVERHEAD + sc.exchange_answer_size(self._n_ai, self._n_ao)
+        self._derive_timeouts(hello)
+        status = self.read_status().status
+        latched = status & LATCHED
+        if latched and (first or not status & Status.ESTOP):
+            self.clear_faults()
+            self._event("faults_cleared", f"cleared latched {'|'.join(Status.names(latched))} "
+                        f"on {'open' if first else 'reconnect'}", status=status)
+        elif latched:
+            self._event("fault_latched", "ESTOP is latched on the device: outputs stay at 0 "
+                        "until clear_faults()", status=status)
+        self.set_watchdog(self.watchdog_ms)
+        self._t_last_us = None
+        return DeviceInfo(backend="serial", proto=hello.proto, fw_version=hello.fw_version,
+                          device_id=hello.device_id, n_ai=hello.n_ai, n_ao=hello.n_ao,
+                          adc_bits=hello.adc_bits, dac_bits=hello.dac_bits,
+                          min_period_us=hello.min_period_us,
+                          extra={"port": self.port, "baud": self.baud,
+                                 "request_timeout_ms": round(self.request_timeout_s * 1e3, 3),
+                                 "exchange_timeout_ms": round(self.exchange_timeout_s * 1e3, 3),
+                                 "watchdog_ms": self.watchdog_ms})
+
+    def _hello(self) -> sc.Hello:
+        last: DAQError | None = None
+        for _ in range(3):  # a board just enumerated may miss the first request
+            try:
+                return sc.unpack_hello(self._transact(sc.HELLO, b"", self.control_timeout_s)
+                                       .payload)
+            except _AttemptFailed as e:
+                last = e.error
+            except sc.CodecError as e:
+                last = ProtocolError(f"HELLO answer from {self.port} is malformed: {e}")
+        if isinstance(last, DeviceSilent):
+            raise DeviceSilent(f"no answer to HELLO from {self.port} at {self.baud} baud: "
+                               "is it a TankDAQ-S, powered, and at this baud rate?")
+        raise last  # type: ignore[misc]
+
+    def _derive_timeouts(self, hello: sc.Hello) -> None:
+        req = sc.OVERHEAD + 2 * hello.n_ao
+        wire = wire_time_s(req + self._ans_frame_len, self.baud)
+        half = self.period_s / 2.0
+        if wire >= half:
+            raise DAQError(f"an EXCHANGE takes {wire * 1e3:.2f} ms on the wire at {self.baud} "
+                           f"baud, more than half the {self.period_s * 1e3:g} ms period (one "
+                           "retry must fit): raise daq.serial.baud or loop.period_s")
+        if hello.min_period_us and self.period_s * 1e6 < hello.min_period_us:
+            raise DAQError(f"loop.period_s={self.period_s:g} is shorter than the device's "
+                           f"minimum period {hello.min_period_us} us")
+        self._wire_s = wire
+        self.request_timeout_s = min(wire + self.latency_s, half)
+        self.exchange_timeout_s = 2.0 * self.request_timeout_s
+
+    def _control(self, ftype: int, payload: bytes = b"") -> sc.Frame:
+        """A control request (idempotent): one retry on a curable failure."""
+        self._ensure_link()
+        failure: DAQError | None = None
+        for attempt in range(2):
+            if attempt:
+                self.stats.retries += 1
+                self._event("retry", f"retrying {sc.type_name(ftype)} after: {failure}")
+            try:
+                return self._transact(ftype, payload, self.control_timeout_s)
+            except _AttemptFailed as e:
+                failure = e.error
+        assert failure is not None
+        raise failure
+
+    def _exchange_once(self, ao: tuple[int, ...], timeout_s: float) -> RawReading:
+        t0 = time.monotonic()
+        frame = self._transact(sc.EXCHANGE, sc.pack_exchange_request(ao), timeout_s)
+        rtt = time.monotonic() - t0
+        try:
+            a = sc.unpack_exchange_answer(frame.payload, self._n_ai, self._n_ao)
+        except sc.CodecError as e:
+            raise self._bad_answer(f"EXCHANGE answer malformed: {e}") from None
+        problem = self._implausible(a, ao)
+        if problem:
+            raise self._bad_answer(f"EXCHANGE answer violates the spec: {problem}")
+        self._note_status(a.status)
+        return RawReading(self._unwrap(a.t_us, t0), a.ai, a.status, a.ao_applied, rtt)
+
+    def _implausible(self, a: sc.ExchangeAnswer, ao: tuple[int, ...]) -> str:
+        """Spec invariants of an EXCHANGE answer; '' when it is consistent."""
+        s = a.status
+        if s & ~sc.STATUS_MASK:
+            return f"status {s:#04x} has bits protocol 1 does not define"
+        if any(c > self._adc_max for c in a.ai):
+            return f"ADC counts {a.ai} beyond {self._adc_max}"
+        applied, clamped = a.ao_applied, bool(s & Status.OUTPUT_CLAMPED)
+        if (applied != ao) != clamped:
+            return f"ao_applied {applied} vs asked {ao} disagrees with OUTPUT_CLAMPED={clamped}"
+        if any(x not in (want, 0) for x, want in zip(applied, ao, strict=True)):
+            return f"ao_applied {applied} is neither the asked {ao} nor 0"
+        if s & FORCES_ZERO and any(applied):
+            return f"ao_applied {applied} not 0 with {'|'.join(Status.names(s & FORCES_ZERO))}"
+        return ""
+
+    def _bad_answer(self, msg: str) -> _AttemptFailed:
+        self.stats.protocol_errors += 1
+        self._event("protocol_error", msg)
+        return _AttemptFailed(ProtocolError(f"{msg} (from {self.port})"))
+
+    def _note_status(self, status: int) -> None:
+        old = self._status
+        self._status = status
+        if old is None or old == status:
+            return
+        up, down = status & ~old, old & ~status
+        parts = [f"+{n}" for n in Status.names(up)] + [f"-{n}" for n in Status.names(down)]
+        self._event("status", "device status " + " ".join(parts), status=status)
+        if up & Status.WDT_TRIPPED:
+            self._event("watchdog_tripped", "the device watchdog tripped: no valid request "
+                        f"within {self.watchdog_ms} ms; pumps held at 0 until clear_faults()")
+
+    def _unwrap(self, t_us: int, t_host: float) -> float:
+        if self._t_last_us is None:
+            # First reading after open / reconnect: continue the clock from the last one.
+            self._t_device_s += (t_host - self._t_last_host) if self._t_last_host else 0.0
+        else:
+            self._t_device_s += ((t_us - self._t_last_us) & 0xFFFFFFFF) / 1e6
+        self._t_last_us = t_us
+        self._t_last_host = t_host
+        return self._t_device_s
+
+    def _next_seq(self) -> int:
+        self._seq = (self._seq + 1) & 0xFF
+        return self._seq
+
+    def _set_read_timeout(self, t: float) -> None:
+        if t != self._timeout_set:
+            self._ser.timeout = t
+            self._timeout_set = t
+
+    def _transact(self, ftype: int, payload: bytes, timeout_s: float) -> sc.Frame:
+        """Send one request, wait for its answer (same SEQ) until the deadline.
+
+        Returns the answer frame (type = ftype | 0x80). Raises _AttemptFailed for a curable
+        failure (timeout, CRC error, NACK 1, wrong type), DeviceNack for another NACK code,
+        DeviceFault for NACK 5, LinkLost when the port goes away.
+        """
+        ser, dec, st = self._ser, self._dec, self.stats
+        name = sc.type_name(ftype)
+        if ser is None:
+            raise LinkLost(f"serial link to {self.port} is down")
+        if dec.pending:
+            # Leftovers of an earlier answer: nothing in them can be this request's answer.
+            self._account(dec.flush(), -1, name)
+        seq = self._next_seq()
+        garbage0, crc0 = dec.garbage_bytes, dec.crc_errors
+        deadline = time.monotonic() + timeout_s
+        st.requests += 1
+        try:
+            ser.write(sc.encode_frame(ftype, seq, payload))
+        except pyserial.SerialTimeoutException as e:
+            raise self._timeout(name, timeout_s, f"write blocked: {e}") from None
+        except (pyserial.SerialException, OSError) as e:
+            raise self._link_lost(e) from None
+        st.frames_tx += 1
+        want = ftype | sc.ANSWER
+        try:
+            while True:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    answer = self._account(dec.flush(), seq, name)
+                    self._count_garbage(garbage0, crc0, name)
+                    if answer is not None:
+                        return self._check_type(answer, want, name)
+                    if dec.crc_errors > crc0:
+                        raise self._crc_failed(name)
+                    raise self._timeout(name, timeout_s)
+                self._set_read_timeout(remaining)
+                data = ser.read(_needed(dec))
+                if not data:
+                    continue  # the deadline check above ends it
+                answer = self._account(dec.feed(data), seq, name)
+                if answer is not None:
+                    self._count_garbage(garbage0, crc0, name)
+                    return self._check_type(answer, want, name)
+                if dec.crc_errors > crc0 and not dec.pending:
+                    # The answer arrived but was corrupted; the device will not send another.
+                    self._count_garbage(garbage0, crc0, name)
+                    raise self._crc_failed(name)
+        except (pyserial.SerialException, OSError) as e:
+            raise self._link_lost(e) from None
+
+    def _account(self, frames: list, seq: int, name: str) -> sc.Frame | None:
+        """Count received frames; return the one answering `seq` (stale ones are dropped)."""
+        answer = None
+        for f in frames:
+            self.stats.frames_rx += 1
+            if f.seq != seq or answer is not None:
+                self.stats.seq_mismatches += 1
+                self._event("seq_mismatch", f"dropped a stale {sc.type_name(f.type)} with SEQ "
+                            f"{f.seq} while waiting for {name} SEQ {seq & 0xFF}")
+                continue
+            answer = f
+        return answer
+
+    def _count_garbage(self, garbage0: int, crc0: int, name: str) -> None:
+        dec = self._dec
+        g, c = dec.garbage_bytes - garbage0, dec.crc_errors - crc0
+        if g:
+            self.stats.garbage_bytes += g
+        if c:
+            self.stats.crc_errors += c
+            self._event("crc_error", f"{c} frame(s) with a bad CRC while waiting for {name}")
+        if g and not c:
+            self._event("garbage", f"{g} stray byte(s) while waiting for {name}")
+
+    def _check_type(self, f: sc.Frame, want: int, name: str) -> sc.Frame:
+        if f.type == want:
+            return f
+        if f.type == sc.NACK:
+            self.stats.nacks += 1
+            try:
+                code = sc.unpack_nack(f.payload)
+            except sc.CodecError:
+                raise self._bad_answer(f"malformed NACK to {name}") from None
+            self._event("nack", f"device refused {name}: NACK {code} "
+                        f"({sc.NACK_CODES.get(code, 'unknown')})", code=code)
+            if code == sc.NACK_BAD_CRC:  # our request was corrupted on the way: curable
+                raise _AttemptFailed(DeviceNack(code, name))
+            if code == sc.NACK_OUTPUTS_LOCKED:
+                err = DeviceFault(f"device refused {name}: NACK 5 (outputs locked): a latched "
+                                  "fault (WDT_TRIPPED or ESTOP) holds the pumps at 0; "
+                                  "clear_faults() first")
+                err.code = code  # type: ignore[attr-defined]
+                raise err
+            raise DeviceNack(code, name)
+        raise self._bad_answer(f"answer to {name} has type {sc.type_name(f.type)}")
+
+    def _timeout(self, name: str, timeout_s: float, why: str = "") -> _AttemptFailed:
+        self.stats.timeouts += 1
+        msg = (f"no answer to {name} from {self.port} within {timeout_s * 1e3:.1f} ms"
+               + (f" ({why})" if why else ""))
+        self._event("timeout", msg)
+        return _AttemptFailed(DeviceSilent(msg))
+
+    def _crc_failed(self, name: str) -> _AttemptFailed:
+        return _AttemptFailed(ProtocolError(f"answer to {name} from {self.port} failed its CRC"))
+
+
+def _needed(dec: sc.FrameDecoder) -> int:
+    """Bytes to read so the decoder can make progress: the rest of the frame at its head, or
+    enough for a header. Reading exactly this never blocks past the end of an answer."""
+    n = dec.pending
+    head = dec.head_length()
+    if head is not None:
+        return max(1, head - n)
+    return max(1, 3 - n)
+
+
+def _reason(e: BaseException) -> str:
+    s = str(e).strip() or type(e).__name__
+    return s.splitlines()[0]

@@ -261,8 +261,9 @@ class CanNode:
         return bytes(buf)
 
     def _ticks(self, t_us: int) -> int:
-        """Device time in 10 ms ticks from the board's wrapping 32-bit microseconds."""
+        """Device time in 10 ms ticks from the board's wrapping 32-bit microseconds (rounded:
+        the board's lock-step clock is a float sum that lands a microsecond short)."""
         if t_us < self._t_us_last:
             self._t_us_wraps += 1
         self._t_us_last = t_us
-        return ((self._t_us_wraps << 32) + t_us) // 10_000 & 0xFF
+        return ((self._t_us_wraps << 32) + t_us + 5_000) // 10_000 & 0xFF

@@ -1,0 +1,56 @@
+"""Shared by the CAN tests: a deterministic plant whose readings can be checked exactly.
+
+RampPlant raises every level at 1 cm per simulated second, so with the board in lock-step at
+10 ms and no sensor noise, the device time alone says what every ADC channel must read: a
+reading whose LEVELS or STATUS bytes were altered anywhere cannot pass `check_reading`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+from drivers.base import RawReading
+from sim.board import SensorModel, TankDAQBoard
+
+PERIOD = 0.01  # the board's lock-step period
+_names = itertools.count()
+
+
+def channel_name(prefix: str = "can-test") -> str:
+    return f"{prefix}-{next(_names)}"
+
+
+class RampPlant:
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.steps = 0
+        self.last_v = (0.0, 0.0)
+
+    def step(self, dt: float, pumps_v: tuple[float, float]) -> None:
+        self.steps += 1
+        self.t = self.steps * dt
+        self.last_v = tuple(pumps_v)
+
+    def levels_cm(self) -> tuple[float, float, float, float]:
+        lv = (self.steps % 2000) * 0.01  # 0..20 cm, below the float switches
+        return (lv, lv, lv, lv)
+
+
+def make_board() -> TankDAQBoard:
+    return TankDAQBoard(RampPlant(), lockstep_period_s=PERIOD, sensor=SensorModel(noise_cm=0.0))
+
+
+def expected_counts(step: int) -> int:
+    lv = (step % 2000) * 0.01
+    return min(4095, max(0, int(math.floor(410.0 + lv * 3276.0 / 30.0 + 0.5))))
+
+
+def check_reading(r: RawReading, t0_steps: int, ao: tuple[int, int]) -> int:
+    """Assert the reading is the intact answer of some exchange; return its plant step."""
+    step = t0_steps + round(r.t_device_s / PERIOD)
+    want = expected_counts(step)
+    assert r.ai == (want,) * 4, (r, step, want)
+    assert r.status == 0, r
+    assert r.ao_applied == ao, r
+    return step

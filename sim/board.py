@@ -109,6 +109,13 @@ class TankDAQBoard:
         self.wdt_trips = 0
         self.rx_crc_errors = 0
         self.exchanges = 0
+        # exchange_lockstep()'s caches (noise tables drawn on first use)
+        self._fast_sensor: SensorModel | None = None
+        self._fast_gain: tuple[float, ...] = ()
+        self._noise_a: list[float] | None = None
+        self._noise_b: list[float] = []
+        self._noise_i = 0
+        self._noise_j = 0
 
     # ------------------------------------------------------------------ requests (spec verbs)
     def hello(self) -> BoardIdentity:
@@ -135,6 +142,97 @@ class TankDAQBoard:
             if self.lockstep_period_s is not None:
                 self._step_plant(self.lockstep_period_s)
             return t_us, ai, status, applied
+
+    def exchange_lockstep(self, ao: list[int] | tuple[int, ...]
+                          ) -> tuple[float | None, tuple[int, ...], int, tuple[int, ...]]:
+        """EXCHANGE on the virtual-time hot path (the in-process sim backend): same rules as
+        exchange() but without the lock, the clock and most allocations. Only for a lock-step
+        board that no other thread touches; with the watchdog on (or free-running) it simply
+        calls exchange(). Returns (device time s at sampling, ai, status, applied), or
+        (None, (), 0, ()) for a DAC value out of range (nothing changes).
+
+        The sensor noise comes from two pre-drawn normal tables of coprime lengths (about 4e9
+        samples before a repeat) instead of four gauss() calls: same distribution, same seed
+        determinism, a different sequence than exchange().
+        """
+        if self.watchdog_ms or self.lockstep_period_s is None:
+            t = self._device_time_s
+            try:
+                _t_us, ai, st, ap = self.exchange(ao)
+            except ValueError:
+                return None, (), 0, ()
+            return t, tuple(ai), st, tuple(ap)
+        if len(ao) != 2:
+            return None, (), 0, ()
+        a0 = int(ao[0])
+        a1 = int(ao[1])
+        if not (0 <= a0 <= DAC_MAX and 0 <= a1 <= DAC_MAX):
+            return None, (), 0, ()
+        f = self.faults
+        plant = self.plant
+        levels = plant.levels_cm()
+        up = f.float_switch or max(levels) >= FLOAT_SWITCH_CM
+        s = self.sensor
+        if f.stuck or f.open_wire:
+            ai = tuple(self._sample())
+        else:
+            if self._fast_sensor is not s:
+                self._fast_sensor = s
+                self._fast_gain = tuple(v / TANK_HEIGHT_CM for v in s.span_counts)
+                if self._noise_a is None:
+                    r = self._rng
+                    k = math.sqrt(0.5)  # the sum of one draw of each table is N(0, 1)
+                    self._noise_a = [r.gauss(0.0, k) for _ in range(65536)]
+                    self._noise_b = [r.gauss(0.0, k) for _ in range(65521)]
+            z, g, n = s.zero_counts, self._fast_gain, s.noise_cm
+            l0, l1, l2, l3 = levels
+            if n > 0.0:
+                i, j = self._noise_i, self._noise_j
+                if i > 65532:
+                    i = 0
+                if j > 65517:
+                    j = 0
+                na, nb = self._noise_a, self._noise_b
+                l0 += n * (na[i] + nb[j])
+                l1 += n * (na[i + 1] + nb[j + 1])
+                l2 += n * (na[i + 2] + nb[j + 2])
+                l3 += n * (na[i + 3] + nb[j + 3])
+                self._noise_i, self._noise_j = i + 4, j + 4
+            # int(c + 0.5) == floor(c + 0.5) wherever the clamp below does not apply
+            c0 = int(z[0] + l0 * g[0] + 0.5)
+            c1 = int(z[1] + l1 * g[1] + 0.5)
+            c2 = int(z[2] + l2 * g[2] + 0.5)
+            c3 = int(z[3] + l3 * g[3] + 0.5)
+            ai = (0 if c0 < 0 else ADC_MAX if c0 > ADC_MAX else c0,
+                  0 if c1 < 0 else ADC_MAX if c1 > ADC_MAX else c1,
+                  0 if c2 < 0 else ADC_MAX if c2 > ADC_MAX else c2,
+                  0 if c3 < 0 else ADC_MAX if c3 > ADC_MAX else c3)
+        self.ao = [a0, a1]
+        latched = self.latched
+        locked = latched & (WDT_TRIPPED | ESTOP)
+        p0, p1 = (0, 0) if locked or up else (a0, a1)
+        st = latched
+        if up:
+            st |= HIGH_LEVEL
+        if (f.open_wire or f.stuck) and self._adc_fault():
+            st |= ADC_FAULT
+        if p0 != a0 or p1 != a1:
+            st |= OUTPUT_CLAMPED
+        t = self._device_time_s
+        self.exchanges += 1
+        dt = self.lockstep_period_s
+        fs = s.pump_full_scale_v
+        plant.step(dt, (p0 * fs[0] / DAC_MAX, p1 * fs[1] / DAC_MAX))
+        self._device_time_s = t + dt
+        # as _apply() after the step: a float switch that just came up zeroes the pumps at once
+        up = f.float_switch or max(plant.levels_cm()) >= FLOAT_SWITCH_CM
+        self.applied = [0, 0] if locked or up else [a0, a1]
+        return t, ai, st, (p0, p1)
+
+    @property
+    def device_time_s(self) -> float:
+        """The board's clock, s (lock-step: simulated time)."""
+        return self._device_time_s
 
     def set_watchdog(self, timeout_ms: int) -> None:
         if not 0 <= timeout_ms <= 0xFFFF:

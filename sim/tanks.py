@@ -54,6 +54,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+_sqrt = math.sqrt
 G_CM_S2 = 981.0
 SQRT_2G = math.sqrt(2.0 * G_CM_S2)
 TANK_HEIGHT_CM = 30.0
@@ -218,16 +219,17 @@ class CoupledTanks:
         k1, k3, k4, kc, c2 = self._k1, self._k3, self._k4, self._kc, self._c2
         top = TANK_HEIGHT_CM
         top2 = self._top2
+        sqrt = _sqrt
         for _ in range(n):
-            o1 = 0.0 if h1 <= 0.0 else k1 * (h1 * lin if h1 < lam else math.sqrt(h1))
-            o2 = c2 * head2 * math.sqrt(head2) if head2 > 0.0 else 0.0
-            o3 = 0.0 if h3 <= 0.0 else k3 * (h3 * lin if h3 < lam else math.sqrt(h3))
-            o4 = 0.0 if h4 <= 0.0 else k4 * (h4 * lin if h4 < lam else math.sqrt(h4))
+            o1 = 0.0 if h1 <= 0.0 else k1 * (h1 * lin if h1 < lam else sqrt(h1))
+            o2 = c2 * head2 * sqrt(head2) if head2 > 0.0 else 0.0
+            o3 = 0.0 if h3 <= 0.0 else k3 * (h3 * lin if h3 < lam else sqrt(h3))
+            o4 = 0.0 if h4 <= 0.0 else k4 * (h4 * lin if h4 < lam else sqrt(h4))
             d = h4 - h3  # connecting pipe, positive from tank 4 to tank 3
             if d >= 0.0:
-                c = kc * (d * lin if d < lam else math.sqrt(d))
+                c = kc * (d * lin if d < lam else sqrt(d))
             else:
-                c = -kc * (-d * lin if -d < lam else math.sqrt(-d))
+                c = -kc * (-d * lin if -d < lam else sqrt(-d))
             h1 += h * (qin1 - o1) * self._ia1
             head2 += h * (qin2 - o2) * self._ia2
             h3 += h * (o1 + c - o3) * self._ia3

@@ -1,0 +1,130 @@
+"""The `sim` backend: the simulated rig in-process, with no wire.
+
+A `sim.board.TankDAQBoard` (watchdog, latching, float switches, ADC, fault injection: the same
+board logic the simulated serial and CAN devices serve) in front of a `sim.tanks.CoupledTanks`
+plant. Two timing modes:
+
+- lock-step (`realtime=False`, the default of `from_config`): every exchange advances the plant
+  by exactly one period (cfg.loop.period_s). Virtual time: as fast as the CPU allows, fully
+  deterministic for a given seed.
+- free-running (`realtime=True`): the plant follows the wall clock, like a real rig.
+
+`exchange()` is on the virtual-time hot path (>= 100 000 periods per second for the whole
+loop), so in lock-step it calls the board's lock-free fast path and builds one RawReading.
+Tests and the sequencer reach the board through `.board` to inject faults
+(`daq.board.faults.float_switch = True`, `.stuck[ch] = counts`, `.open_wire.add(ch)`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from drivers.base import DAQ, DAQError, DeviceInfo, DeviceNack, RawReading
+from sim.board import SensorModel, TankDAQBoard
+from sim.tanks import CoupledTanks
+
+_new = object.__new__
+
+
+class SimDAQ(DAQ):
+    """The simulated TankDAQ rig in this process."""
+
+    backend = "sim"
+
+    def __init__(self, plant: CoupledTanks | None = None, *, period_s: float = 0.1,
+                 realtime: bool = False, seed: int = 1, noise_cm: float = 0.05,
+                 watchdog_ms: int = 0):
+        super().__init__()
+        self.plant = plant if plant is not None else CoupledTanks()
+        self.period_s = float(period_s)
+        self.realtime = bool(realtime)
+        self.board = TankDAQBoard(self.plant, lockstep_period_s=None if realtime else period_s,
+                                  seed=seed, sensor=SensorModel(noise_cm=noise_cm))
+        self.watchdog_ms = int(watchdog_ms)
+        self._info: DeviceInfo | None = None
+        self._fast = None
+
+    @classmethod
+    def from_config(cls, cfg: Any, *, realtime: bool = False) -> SimDAQ:
+        noise = cfg.plant.noise_cm if cfg.daq.sim.noise else 0.0
+        return cls(CoupledTanks.from_config(cfg), period_s=cfg.loop.period_s, realtime=realtime,
+                   seed=cfg.daq.sim.seed, noise_cm=noise)
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> DeviceInfo:
+        ident = self.board.hello()
+        if self.watchdog_ms:
+            self.board.set_watchdog(self.watchdog_ms)
+        mode = "free-running" if self.realtime else "lock-step"
+        self._info = DeviceInfo(
+            backend=self.backend, proto=1, fw_version=ident.fw_version,
+            device_id=ident.device_id, n_ai=ident.n_ai, n_ao=ident.n_ao,
+            adc_bits=ident.adc_bits, dac_bits=ident.dac_bits,
+            min_period_us=ident.min_period_us,
+            extra={"mode": mode, "period_s": self.period_s, "plant": "CoupledTanks"})
+        # Lock-step: nothing else touches the board, so its lock-free fast path is exact (it
+        # falls back to the locked exchange itself while a watchdog is set).
+        self._fast = None if self.realtime else self.board.exchange_lockstep
+        self._t_us_last = 0
+        self._t_wraps = 0
+        self._is_open = True
+        return self._info
+
+    def describe(self) -> DeviceInfo:
+        if self._info is None:
+            raise DAQError("sim DAQ not open: call open() first")
+        return self._info
+
+    def close(self) -> None:
+        if not self._is_open:
+            return
+        self.board.exchange((0, 0))  # outputs to 0, always in range
+        self._is_open = False
+
+    # ------------------------------------------------------------------ periodic traffic
+    def exchange(self, ao: tuple[int, ...] | list[int]) -> RawReading:
+        fast = self._fast
+        stats = self.stats
+        stats.requests += 1
+        if fast is not None:
+            t, ai, status, applied = fast(ao)
+            if t is None:
+                stats.nacks += 1
+                raise DeviceNack(4, "EXCHANGE")
+            stats.frames_tx += 1
+            stats.frames_rx += 1
+            # RawReading(t, ai, status, applied, 0.0) at less than half the cost of the frozen
+            # dataclass __init__ (this is the virtual-time hot path); same object, same fields.
+            r = _new(RawReading)
+            r.__dict__.update(t_device_s=t, ai=ai, status=status, ao_applied=applied, rtt_s=0.0)
+            return r
+        if not self._is_open:
+            raise DAQError("sim DAQ not open: call open() first")
+        t0 = time.perf_counter()
+        try:
+            t_us, ai, status, applied = self.board.exchange(ao)
+        except ValueError:
+            stats.nacks += 1
+            raise DeviceNack(4, "EXCHANGE") from None
+        stats.frames_tx += 1
+        stats.frames_rx += 1
+        if t_us < self._t_us_last:  # the device clock wrapped (every 71.6 min)
+            self._t_wraps += 1
+        self._t_us_last = t_us
+        t = (t_us + (self._t_wraps << 32)) * 1e-6
+        return RawReading(t, tuple(ai), status, tuple(applied), time.perf_counter() - t0)
+
+    # ------------------------------------------------------------------ faults
+    def estop(self) -> int:
+        self.stats.requests += 1
+        return self.board.estop()
+
+    def clear_faults(self) -> int:
+        self.stats.requests += 1
+        return self.board.clear_faults()
+
+    def read_status(self) -> tuple[int, int, int, int]:
+        """READ_STATUS: (status, uptime_ms, rx_crc_errors, wdt_trips)."""
+        self.stats.requests += 1
+        return self.board.read_status()

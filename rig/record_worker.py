@@ -166,7 +166,10 @@ def run(spec: dict, cmd_fd: int) -> dict:
     cmds = Commands(cmd_fd)
     wall_col, cycle_col = INDEX["wall_ns"], INDEX["cycle"]
     flush_s = float(spec.get("flush_s", 1.0))
-    idle_s = min(0.005, flush_s / 4)
+    idle_s = min(0.005, flush_s / 20)
+    # close chunks a little early: a row waits up to one loop turn in the ring and the
+    # chunk closes up to one turn late, and the bound is on the data, not on the timer
+    flush_every = max(0.9 * flush_s, flush_s - 10 * idle_s)
     last_flush = time.monotonic()
     closing = False
 
@@ -192,25 +195,23 @@ def run(spec: dict, cmd_fd: int) -> dict:
             out.samples_block(block, wall_col, cycle_col)
             if live:
                 live.samples(block)
-        busy = len(block) == BATCH
-        if handle(cmds.poll(0.0 if busy or len(block) else idle_s)) or cmds.eof:
+        busy = len(block) >= 256  # rows arrive faster than ~50 000/s: do not sleep
+        if handle(cmds.poll(0.0 if busy else idle_s)) or cmds.eof:
             closing = True
         now = time.monotonic()
-        if now - last_flush >= flush_s:
+        if now - last_flush >= flush_every:
             out.flush()
             if live:
                 live.flush()
             last_flush = now
-        if closing and ring.write_count() == out.samples:
-            break
-        if closing and not len(block):
-            # the producer is gone or closing: what is in the ring now is all there will be
-            rest = ring.take()
+        if closing:
+            # the producer closed or died: what is in the ring now is all there will be
+            rest = ring.take(BATCH)
             while len(rest):
                 out.samples_block(rest, wall_col, cycle_col)
                 if live:
                     live.samples(rest)
-                rest = ring.take()
+                rest = ring.take(BATCH)
             break
     handle(cmds.poll(0.0))
     summary = {"samples": out.samples, "events": out.events, "ift_iterations": out.ift,

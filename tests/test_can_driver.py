@@ -1,0 +1,324 @@
+"""drivers.can.CanDAQ against sim.can_node.CanNode on python-can's virtual bus.
+
+The board is the real sim.board logic; the plant is the deterministic ramp of _can_rig, so
+every reading the driver returns is checked byte for byte against what the board sampled.
+"""
+
+from __future__ import annotations
+
+import time
+
+import can
+import pytest
+from _can_rig import channel_name, check_reading, make_board
+
+from drivers import can_codec as codec
+from drivers.base import DeviceSilent, LinkLost, PortAbsent, Status
+from drivers.can import CanDAQ
+from sim.can_node import CanNode
+
+
+@pytest.fixture
+def rig():
+    """(board, node, daq, channel), the DAQ open, the node operational."""
+    ch = channel_name()
+    board = make_board()
+    node = CanNode(board, channel=ch).start()
+    daq = CanDAQ(channel=ch, period_s=0.05)
+    daq.open()
+    yield board, node, daq, ch
+    daq.close()
+    node.stop()
+    assert node.error is None
+
+
+def test_open_starts_the_node_and_describes_it(rig):
+    board, node, daq, _ = rig
+    info = daq.describe()
+    assert node.state == codec.STATE_OPERATIONAL
+    assert board.watchdog_ms == 250
+    assert info.backend == "can" and info.n_ai == 4 and info.n_ao == 2
+    assert info.extra["node"] == 1 and info.extra["nmt_state"] == "operational"
+    assert daq.stats.nmt_starts == 1
+
+
+def test_exchanges_return_exactly_what_the_board_sampled(rig):
+    board, node, daq, _ = rig
+    steps = []
+    for i in range(300):
+        ao = (i, 4095 - i)
+        r = daq.exchange(ao)
+        steps.append(check_reading(r, 0, ao))
+        assert board.applied == list(ao)
+    assert steps == list(range(1, 301))  # the open's zero exchange was step 0
+    s = daq.stats
+    assert (s.crc_errors, s.timeouts, s.retries, s.seq_mismatches, s.unpaired) == (0,) * 5
+    assert s.frames_tx == s.requests + 1  # + the NMT start
+
+
+def test_every_fault_counted_and_no_corrupt_reading_reaches_the_caller():
+    """1 % corrupted answers, 1 % dropped commands, 3000 exchanges."""
+    ch = channel_name()
+    board = make_board()
+    with CanNode(board, channel=ch, seed=5) as node, \
+            CanDAQ(channel=ch, period_s=0.05) as daq:
+        board.faults.corrupt_prob = 0.01
+        board.faults.drop_prob = 0.01
+        n, good, failed, longest = 3000, 0, 0, 0.0
+        last_step = 0
+        for i in range(n):
+            ao = (100 + i % 50, 200)
+            t = time.perf_counter()
+            try:
+                r = daq.exchange(ao)
+            except DeviceSilent:
+                failed += 1
+            else:
+                step = check_reading(r, 0, ao)
+                assert step > last_step
+                last_step = step
+                good += 1
+            longest = max(longest, time.perf_counter() - t)
+        s, inj = daq.stats, node.injected
+    assert inj["dropped"] > 10 and inj["corrupt_status"] > 5 and inj["corrupt_levels"] > 5
+    assert s.crc_errors == inj["corrupt_status"]
+    assert s.error_frames == inj["corrupt_levels"]
+    assert s.unpaired == inj["corrupt_levels"]  # the STATUS after a destroyed LEVELS
+    assert s.timeouts >= inj["dropped"]  # (more only if this machine stalled a thread)
+    failed_attempts = s.timeouts + s.crc_errors + s.unpaired
+    # Every failed attempt was followed by its retry, or was the last of a failed exchange.
+    assert failed_attempts == s.retries + failed
+    assert good + failed == n
+    # No exchange blocked longer than its timeout (plus the scheduler's wake-up latency).
+    assert longest < daq.exchange_timeout_s + 0.02, longest
+    events = {e.kind for e in daq.poll_events()}
+    assert {"crc_error", "timeout", "unpaired", "bus_error", "retry"} <= events
+
+
+def test_late_answers_are_discarded_as_stale(rig):
+    board, node, daq, _ = rig
+    board.faults.late_s = 0.03  # longer than the first attempt (25 ms), shorter than 50 ms
+    with pytest.raises(DeviceSilent):
+        daq.exchange((1, 2))  # answer 1 late; the retry's answer late too
+    board.faults.late_s = 0.0
+    time.sleep(0.05)
+    for _ in range(20):
+        check_reading(daq.exchange((1, 2)), 0, (1, 2))
+    assert daq.stats.timeouts == 2 and daq.stats.retries == 1
+    assert daq.stats.seq_mismatches == 2  # the two late STATUS frames, discarded
+    assert daq.stats.stale_frames == 2  # and their LEVELS
+
+
+def test_every_status_flag(rig):
+    board, node, daq, _ = rig
+    r = daq.exchange((500, 600))
+    assert r.status == 0 and r.ao_applied == (500, 600)
+
+    board.faults.float_switch = True  # HIGH_LEVEL: not latched, pumps forced to 0
+    r = daq.exchange((500, 600))
+    assert r.status == Status.HIGH_LEVEL | Status.OUTPUT_CLAMPED and r.ao_applied == (0, 0)
+    board.faults.float_switch = False
+    r = daq.exchange((500, 600))
+    assert r.status == 0 and r.ao_applied == (500, 600)
+
+    board.faults.open_wire = {2}  # ADC_FAULT: the channel reads 0
+    r = daq.exchange((500, 600))
+    assert r.status == Status.ADC_FAULT and r.ai[2] == 0
+    board.faults.open_wire = set()
+    board.faults.stuck = {1: 4090}
+    r = daq.exchange((500, 600))
+    assert r.status == Status.ADC_FAULT and r.ai[1] == 4090
+    board.faults.stuck = {}
+
+    st = daq.estop()  # ESTOP: latched until CLEAR_FAULTS
+    assert st & Status.ESTOP
+    for _ in range(3):
+        r = daq.exchange((500, 600))
+        assert r.status == Status.ESTOP | Status.OUTPUT_CLAMPED and r.ao_applied == (0, 0)
+    assert board.applied == [0, 0]
+    assert daq.clear_faults() == 0
+    r = daq.exchange((500, 600))
+    assert r.status == 0 and r.ao_applied == (500, 600)
+
+
+def test_can_watchdog_trips_at_250_ms_and_latches(rig):
+    board, node, daq, _ = rig
+    for _ in range(5):  # fed every ~0.2 s: well inside 250 ms, never trips
+        daq.exchange((700, 800))
+        time.sleep(0.2)
+    assert daq.exchange((700, 800)).status == 0
+    time.sleep(0.3)  # no PUMP_CMD for 300 ms
+    assert board.latched & Status.WDT_TRIPPED and board.applied == [0, 0]
+    r = daq.exchange((700, 800))
+    assert r.status == Status.WDT_TRIPPED | Status.OUTPUT_CLAMPED and r.ao_applied == (0, 0)
+    r = daq.exchange((700, 800))
+    assert r.status & Status.WDT_TRIPPED, "WDT_TRIPPED must stay latched"
+    assert daq.clear_faults() == 0
+    assert daq.exchange((700, 800)).ao_applied == (700, 800)
+    assert board.wdt_trips == 1
+
+
+def test_bad_pump_commands_are_ignored(rig):
+    board, node, daq, ch = rig
+    ids = codec.frame_ids(1)
+    daq.exchange((3, 4))  # feeds the watchdog: the spy waits 100 ms below
+    with can.Bus(interface="virtual", channel=ch) as spy:
+        good = codec.encode_pump_cmd(10, 20, 99)
+        bad_crc = good[:7] + bytes([good[7] ^ 0x01])
+        body = (4096).to_bytes(2, "little") + (0).to_bytes(2, "little") + bytes([98, 0, 0])
+        over = body + bytes([codec.crc8(body)])
+        for data in (bad_crc, over):
+            spy.send(can.Message(arbitration_id=ids.pump_cmd, data=data, is_extended_id=False))
+        t_end = time.monotonic() + 0.1
+        answers = []
+        while time.monotonic() < t_end:
+            m = spy.recv(0.05)
+            if m is not None and m.arbitration_id in (ids.levels, ids.status):
+                answers.append(m)
+    assert answers == []
+    assert node.injected["ignored_crc"] == 1 and node.injected["ignored_range"] == 1
+    assert board.rx_crc_errors == 1
+    check_reading(daq.exchange((3, 4)), 0, (3, 4))  # the link carries on
+
+
+def test_node_id_selects_the_frames():
+    ch = channel_name()
+    board = make_board()
+    with CanNode(board, channel=ch, node=3):
+        with CanDAQ(channel=ch, node=3, period_s=0.05) as daq:
+            check_reading(daq.exchange((5, 6)), 0, (5, 6))
+        other = CanDAQ(channel=ch, node=2, period_s=0.05, open_timeout_s=0.3)
+        with pytest.raises(DeviceSilent, match="no heartbeat from TankDAQ node 2"):
+            other.open()
+
+
+def test_no_node_and_no_interface_are_clear_errors():
+    with pytest.raises(DeviceSilent, match="no heartbeat"):
+        CanDAQ(channel=channel_name(), open_timeout_s=0.25).open()
+    with pytest.raises(PortAbsent, match="cannot open CAN interface 'nosuchbus'"):
+        CanDAQ(interface="nosuchbus", channel="x").open()
+
+
+def test_node_reset_behind_the_drivers_back_is_restarted(rig):
+    board, node, daq, ch = rig
+    daq.exchange((300, 300))
+    with can.Bus(interface="virtual", channel=ch) as other_host:
+        other_host.send(can.Message(arbitration_id=0, data=codec.encode_nmt(codec.NMT_RESET, 0),
+                                    is_extended_id=False))
+    time.sleep(0.05)
+    assert node.state == codec.STATE_PRE_OPERATIONAL and board.applied == [0, 0]
+    results = []
+    for _ in range(5):
+        try:
+            results.append(daq.exchange((300, 300)))
+        except DeviceSilent:
+            results.append(None)
+    assert node.state == codec.STATE_OPERATIONAL
+    assert results[-1] is not None and results[-1].ao_applied == (300, 300)
+    assert daq.stats.reconnects == 1 and daq.stats.nmt_starts == 2
+    assert "reconnected" in {e.kind for e in daq.poll_events()}
+
+
+def test_close_zeroes_outputs_and_can_stop_the_node():
+    ch = channel_name()
+    board = make_board()
+    with CanNode(board, channel=ch) as node:
+        daq = CanDAQ(channel=ch, period_s=0.05, stop_on_close=True)
+        daq.open()
+        daq.exchange((1000, 2000))
+        assert board.applied == [1000, 2000]
+        daq.close()
+        daq.close()  # idempotent
+        time.sleep(0.05)
+        assert board.applied == [0, 0] and board.ao == [0, 0]
+        assert node.state == codec.STATE_STOPPED
+
+
+def _unplug_cycle(daq: CanDAQ, board, node, seconds: float) -> dict:
+    """Exchange every 20 ms; unplug the node for `seconds`; report what the driver saw."""
+    ao = (1500, 2500)
+    for _ in range(10):
+        daq.exchange(ao)
+        time.sleep(0.02)
+    assert board.applied == list(ao)
+    node.unplug()
+    t_unplug = time.monotonic()
+    first_error = lost_at = wdt_at = None
+    while time.monotonic() - t_unplug < seconds:
+        t = time.monotonic()
+        try:
+            daq.exchange(ao)
+        except DeviceSilent:
+            first_error = first_error or t - t_unplug
+        except LinkLost:
+            first_error = first_error or t - t_unplug
+            lost_at = lost_at or t - t_unplug
+        assert time.monotonic() - t < daq.exchange_timeout_s + 0.02
+        if wdt_at is None and board.latched & Status.WDT_TRIPPED:
+            wdt_at = time.monotonic() - t_unplug
+            assert board.applied == [0, 0]
+        time.sleep(0.02)
+    node.replug()
+    t_replug = time.monotonic()
+    back = None
+    while time.monotonic() - t_replug < 2.0:
+        try:
+            back = daq.exchange(ao)
+            break
+        except (DeviceSilent, LinkLost):
+            time.sleep(0.02)
+    return {"first_error": first_error, "lost_at": lost_at, "wdt_at": wdt_at, "back": back,
+            "back_after": time.monotonic() - t_replug}
+
+
+@pytest.mark.slow
+def test_unplugged_for_2_s_watchdog_zeroes_pumps_and_driver_reconnects(rig):
+    board, node, daq, _ = rig
+    out = _unplug_cycle(daq, board, node, 2.0)
+    assert out["first_error"] < 0.05 + 0.03  # the first exchange after the unplug fails
+    assert 0.3 < out["lost_at"] < 0.35 + 0.1  # heartbeat loss reported at its timeout
+    assert 0.25 <= out["wdt_at"] < 0.35  # the node's CAN watchdog: 250 ms
+    back = out["back"]
+    assert back is not None and out["back_after"] < 0.3  # a heartbeat and an NMT start
+    # Policy "never": the latched trip stays, pumps at 0, until the caller clears it.
+    assert back.status == Status.WDT_TRIPPED | Status.OUTPUT_CLAMPED and back.ao_applied == (0, 0)
+    assert daq.exchange((1500, 2500)).status & Status.WDT_TRIPPED
+    assert daq.clear_faults() == 0
+    assert daq.exchange((1500, 2500)).ao_applied == (1500, 2500)
+    s = daq.stats
+    assert s.heartbeat_losses == 1 and s.reconnects == 1 and s.nmt_starts == 2
+    assert node.injected["power_ups"] == 2
+    kinds = [e.kind for e in daq.poll_events()]
+    assert kinds.index("timeout") < kinds.index("heartbeat_lost") < kinds.index("reconnected")
+
+
+def test_auto_clear_on_reconnect_policy():
+    ch = channel_name()
+    board = make_board()
+    with CanNode(board, channel=ch) as node, \
+            CanDAQ(channel=ch, period_s=0.05, auto_clear="reconnect") as daq:
+        out = _unplug_cycle(daq, board, node, 0.5)
+        assert out["back"] is not None and out["back"].status & Status.WDT_TRIPPED
+        r = daq.exchange((1500, 2500))  # this one carries CLEAR_FAULTS
+        assert r.status == 0 and r.ao_applied == (1500, 2500)
+        daq.estop()  # ESTOP is never cleared by the policy
+        node.unplug()
+        time.sleep(0.5)
+        node.replug()
+        time.sleep(0.15)
+        with pytest.raises((LinkLost, DeviceSilent)):
+            daq.exchange((1500, 2500))  # reports the loss
+        r = daq.exchange((1500, 2500))
+        assert r.status & Status.ESTOP and r.ao_applied == (0, 0)
+
+
+def test_from_config():
+    from rig import config
+
+    cfg = config.override(config.Config(), {"daq.backend": "can", "daq.can.node": 4,
+                                            "daq.can.channel": "abc", "loop.period_s": 0.02})
+    daq = CanDAQ.from_config(cfg)
+    assert (daq.node, daq.channel, daq.interface, daq.period_s) == (4, "abc", "virtual", 0.02)
+    assert daq.exchange_timeout_s == pytest.approx(0.02)
+    assert daq.attempt_timeout_s == pytest.approx(0.01)
+    assert daq.ids.pump_cmd == 0x204

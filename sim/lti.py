@@ -111,16 +111,22 @@ class LtiPlant:
 
     def discretise(self, h: float) -> DiscretePlant:
         """The exact ZOH transfer function in z^-1."""
-        from scipy.signal import ss2tf
-
         Phi, G0, G1, C, D, d, f = self._discrete_ss(h)
         n = Phi.shape[0]
-        # C (zI - Phi)^-1 G in z^-1: numerator from ss2tf, same denominator for both taps.
-        num0, den = ss2tf(Phi, G0.reshape(n, 1), C.reshape(1, n), np.zeros((1, 1)))
-        num1, _ = ss2tf(Phi, G1.reshape(n, 1), C.reshape(1, n), np.zeros((1, 1)))
-        num0, num1, den = np.ravel(num0), np.ravel(num1), np.ravel(den)
-        # ss2tf gives coefficients in powers of z (length n+1, leading 0): the same arrays
-        # read in powers of z^-1 since numerator and denominator have equal length.
+        # A(z^-1) from the discrete poles; B from the Markov parameters C Phi^(j-1) Gamma
+        # (b = a * markov, truncated): ss2tf's numerator, a difference of two nearly equal
+        # polynomials, loses most digits for slow high-order plants such as 1/(s+1)^4.
+        den = np.real(np.poly(np.linalg.eigvals(Phi)))
+
+        def numerator(G: np.ndarray) -> np.ndarray:
+            mk = np.zeros(n + 1)
+            v = G.copy()
+            for j in range(1, n + 1):
+                mk[j] = C @ v
+                v = Phi @ v
+            return np.array([den[: j + 1] @ mk[j::-1] for j in range(n + 1)])
+
+        num0, num1 = numerator(G0), numerator(G1)
         num = _padd(num0, _shift(num1, 1))
         if D != 0.0:  # y[n] also sees D times the input held at nh: u[n-d-1] if f > 0
             num = _padd(num, D * _shift(den, 1 if f > 0 else 0))

@@ -36,9 +36,10 @@ the step. z = 8 cm (an 8 cm dead volume below the tap) makes the open-loop step
 1.75 V -> 2.35 V from steady state fit, by least squares, to K = 19.2 cm/V, T = 87 s,
 delay 1.9 s (the paper: 19.2, 88.2, 1.75), while a small step around y0 fits 21.45, 102.6, 1.03
 (z = 0 would give 18.3, 81.5, 2.15). tests/test_tanks.py measures both. The large step ends at
-25.5 cm, below the 27 cm safety limit and the 28 cm float switches. Tank 1's and the lower
-tanks' orifices (0.1 cm^2) and the connecting pipe (0.3 cm^2) put tanks 3 and 4 at about 6 cm at
-the operating point and below 25 cm while tank 2 is below 27 cm. Pump 1 (same pump model) at
+25.5 cm, below the 27 cm safety limit and the 28 cm float switches. The lower tanks' orifices
+(0.11 cm^2) and the connecting pipe (0.3 cm^2) put tanks 3 and 4 at about 5 cm at the operating
+point and below 27 cm while tank 2 is, with or without the disturbance; tank 1's orifice
+(0.1 cm^2) keeps it low. Pump 1 (same pump model) at
 its default disturbance of 1.5 V adds 0.8 * 31.3 * (1.5 - 1.068) = 10.8 cm^3/s to tank 2: an
 input disturbance of 0.35 V on pump 2 (7.4 cm open-loop, well inside pump 2's range).
 
@@ -69,7 +70,7 @@ class TankParams:
     slot_coeff: float = 0.20699
     slot_offset_cm: float = 8.0
     # Bottom orifices of tanks 1, 3, 4 (effective area, discharge coefficient included), cm^2.
-    orifice_cm2: tuple[float, float, float] = (0.1, 0.1, 0.1)
+    orifice_cm2: tuple[float, float, float] = (0.1, 0.11, 0.11)
     connect_cm2: float = 0.3  # connecting pipe between tanks 3 and 4
     pump_gain: tuple[float, float] = (31.311, 31.311)  # cm^3/s per volt above the dead band
     dead_band_v: tuple[float, float] = (1.0678, 1.0678)
@@ -125,7 +126,9 @@ class CoupledTanks:
         self.t = 0.0
         # Heads in the state: tank 2 is held as head2 = level + slot offset (the slot's head).
         self._h1, self._h3, self._h4 = float(levels_cm[0]), float(levels_cm[2]), float(levels_cm[3])
-        self._head2 = max(0.0, float(levels_cm[1]) + p.slot_offset_cm)
+        # (a level of 0 reads the same for any water below the tap: take it as empty)
+        l2 = float(levels_cm[1])
+        self._head2 = l2 + p.slot_offset_cm if l2 > 0.0 else 0.0
         # Hot-path constants.
         a1, a2, a3, a4 = p.area_cm2
         self._ia1, self._ia2, self._ia3, self._ia4 = 1 / a1, 1 / a2, 1 / a3, 1 / a4

@@ -1,0 +1,197 @@
+"""sim.slcan_adapter on a real pty, driven by pyserial and by python-can's own slcan interface,
+and the whole CAN stack through it: CanDAQ(interface="slcan") -> pty -> adapter -> virtual
+bus -> CanNode -> the board."""
+
+from __future__ import annotations
+
+import time
+
+import can
+import pytest
+import serial
+from _can_rig import channel_name, check_reading, make_board
+
+from drivers import can_codec as codec
+from drivers.base import DeviceSilent, LinkLost, Status
+from drivers.can import CanDAQ
+from sim.can_node import CanNode
+from sim.slcan_adapter import SlcanAdapter
+
+SLCAN = {"sleep_after_open": 0}  # the emulation needs no settling time after open
+
+
+@pytest.fixture
+def adapter():
+    ch = channel_name("slcan")
+    with SlcanAdapter(ch) as a:
+        yield a
+
+
+def _ask(port: serial.Serial, line: bytes) -> bytes:
+    port.write(line + b"\r")
+    out = b""
+    t_end = time.monotonic() + 1.0
+    while time.monotonic() < t_end and not out.endswith((b"\r", b"\a")):
+        out += port.read(1)
+    return out
+
+
+def test_lawicel_commands_on_the_pty(adapter):
+    with serial.Serial(adapter.port, 115200, timeout=0.5) as p, \
+            can.Bus(interface="virtual", channel=adapter.bus_channel) as bus:
+        assert _ask(p, b"V") == b"V1013\r"
+        assert _ask(p, b"N") == b"NTKDA\r"
+        assert _ask(p, b"S9") == b"\r" and adapter.bitrate == 83300
+        assert _ask(p, b"S6") == b"\r" and adapter.bitrate == 500000
+        assert _ask(p, b"SX") == b"\a"
+        assert _ask(p, b"t1232AABB") == b"\a"  # channel closed
+        assert _ask(p, b"Z0") == b"\r"
+        assert _ask(p, b"O") == b"\r"
+        assert _ask(p, b"O") == b"\a"  # already open
+        assert _ask(p, b"S4") == b"\a"  # no bit rate change while open
+        assert _ask(p, b"t1232AABB") == b"z\r"
+        m = bus.recv(1.0)
+        assert (m.arbitration_id, bytes(m.data), m.is_extended_id) == (0x123, b"\xaa\xbb", False)
+        assert _ask(p, b"T1ABCDEF0101") == b"Z\r"
+        m = bus.recv(1.0)
+        assert (m.arbitration_id, bytes(m.data), m.is_extended_id) == (0x1ABCDEF0, b"\x01", True)
+        assert _ask(p, b"r7FF0") == b"z\r"
+        assert bus.recv(1.0).is_remote_frame
+        for bad in (b"t12", b"t1239", b"t1232AAB", b"t8002AABB", b"t1232GGHH", b"d1231AA", b"Q"):
+            assert _ask(p, bad) == b"\a", bad
+        assert _ask(p, b"F") == b"F00\r"
+        bus.send(can.Message(arbitration_id=0x0, is_error_frame=True))
+        bus.send(can.Message(arbitration_id=0x7A1, data=b"\x01\x02\x03", is_extended_id=False))
+        line = b""
+        while not line.endswith(b"\r"):
+            line += p.read(1)
+        assert line == b"t7A13010203\r"  # the error frame has no SLCAN form: not forwarded
+        assert _ask(p, b"") == b"\r"
+        assert _ask(p, b"F") == b"F80\r"  # ... but it set the bus-error flag
+        assert _ask(p, b"F") == b"F00\r"
+        assert _ask(p, b"C") == b"\r"
+        bus.send(can.Message(arbitration_id=0x7A1, data=b"\x01", is_extended_id=False))
+        time.sleep(0.1)
+        assert p.in_waiting == 0  # closed: nothing forwarded
+    assert adapter.counts["error_frames"] == 1
+
+
+def test_python_can_slcan_interface_talks_to_it(adapter):
+    with can.Bus(interface="slcan", channel=adapter.port, bitrate=250000, **SLCAN) as host, \
+            can.Bus(interface="virtual", channel=adapter.bus_channel) as bus:
+        assert adapter.is_open and adapter.bitrate == 250000
+        assert host.get_version(1.0) == (10, 13)
+        assert host.get_serial_number(1.0) == "TKDA"
+        host.send(can.Message(arbitration_id=0x201, data=b"\x01\x02\x03\x04\x05\x06\x07\x08",
+                              is_extended_id=False))
+        m = bus.recv(1.0)
+        assert m.arbitration_id == 0x201 and bytes(m.data) == bytes(range(1, 9))
+        bus.send(can.Message(arbitration_id=0x181, data=b"\xff\x00", is_extended_id=False))
+        got = host.recv(1.0)
+        assert got.arbitration_id == 0x181 and bytes(got.data) == b"\xff\x00"
+    assert not adapter.is_open  # python-can closes the channel on shutdown
+
+
+@pytest.fixture
+def slcan_rig():
+    ch = channel_name("slcan")
+    board = make_board()
+    node = CanNode(board, channel=ch, seed=7).start()
+    adapter = SlcanAdapter(ch).start()
+    daq = CanDAQ(interface="slcan", channel=adapter.port, period_s=0.05, bus_kwargs=SLCAN)
+    daq.open()
+    yield board, node, daq, adapter
+    daq.close()
+    adapter.stop()
+    node.stop()
+    assert node.error is None
+
+
+def test_exchanges_over_slcan_are_exact(slcan_rig):
+    board, node, daq, adapter = slcan_rig
+    assert daq.describe().extra["interface"] == "slcan"
+    for i in range(200):
+        ao = (i * 20, 4000 - i * 20)
+        check_reading(daq.exchange(ao), 0, ao)
+    assert daq.stats.timeouts == 0 and daq.stats.crc_errors == 0
+
+
+@pytest.mark.slow
+def test_faults_over_slcan_counted_and_never_handed_out(slcan_rig):
+    board, node, daq, adapter = slcan_rig
+    board.faults.corrupt_prob = 0.01
+    board.faults.drop_prob = 0.01
+    n, failed, longest, last_step = 2000, 0, 0.0, 0
+    for i in range(n):
+        ao = (100 + i % 50, 200)
+        t = time.perf_counter()
+        try:
+            r = daq.exchange(ao)
+        except DeviceSilent:
+            failed += 1
+        else:
+            step = check_reading(r, 0, ao)
+            assert step > last_step
+            last_step = step
+        longest = max(longest, time.perf_counter() - t)
+    s, inj = daq.stats, node.injected
+    assert inj["dropped"] > 5 and inj["corrupt_status"] > 3 and inj["corrupt_levels"] > 3
+    assert s.crc_errors == inj["corrupt_status"]
+    # SLCAN has no error frames: a LEVELS destroyed on the wire just never arrives, and
+    # the driver sees its STATUS unpaired.
+    assert s.error_frames == 0 and adapter.counts["error_frames"] == inj["corrupt_levels"]
+    assert s.unpaired == inj["corrupt_levels"]
+    assert s.timeouts >= inj["dropped"]
+    assert s.timeouts + s.crc_errors + s.unpaired == s.retries + failed
+    assert longest < daq.exchange_timeout_s + 0.02, longest
+
+
+def test_estop_and_watchdog_over_slcan(slcan_rig):
+    board, node, daq, adapter = slcan_rig
+    assert daq.estop() & Status.ESTOP
+    r = daq.exchange((900, 900))
+    assert r.status == Status.ESTOP | Status.OUTPUT_CLAMPED and r.ao_applied == (0, 0)
+    assert daq.clear_faults() == 0
+    assert daq.exchange((900, 900)).ao_applied == (900, 900)
+    time.sleep(0.3)
+    r = daq.exchange((900, 900))
+    assert r.status == Status.WDT_TRIPPED | Status.OUTPUT_CLAMPED and r.ao_applied == (0, 0)
+
+
+@pytest.mark.slow
+def test_unplug_2_s_over_slcan(slcan_rig):
+    board, node, daq, adapter = slcan_rig
+    ao = (1500, 2500)
+    for _ in range(5):
+        daq.exchange(ao)
+        time.sleep(0.02)
+    node.unplug()  # the node leaves the bus; the USB adapter stays
+    t0 = time.monotonic()
+    errors, wdt_at = [], None
+    while time.monotonic() - t0 < 2.0:
+        t = time.monotonic()
+        try:
+            daq.exchange(ao)
+        except (DeviceSilent, LinkLost) as e:
+            errors.append((t - t0, type(e)))
+        assert time.monotonic() - t < daq.exchange_timeout_s + 0.02
+        if wdt_at is None and board.latched & Status.WDT_TRIPPED:
+            wdt_at = time.monotonic() - t0
+        time.sleep(0.02)
+    assert errors[0][0] < 0.08 and errors[0][1] is DeviceSilent
+    assert LinkLost in {k for _, k in errors}
+    assert 0.25 <= wdt_at < 0.35 and board.applied == [0, 0]
+    node.replug()
+    t1 = time.monotonic()
+    back = None
+    while back is None and time.monotonic() - t1 < 2.0:
+        try:
+            back = daq.exchange(ao)
+        except (DeviceSilent, LinkLost):
+            time.sleep(0.02)
+    assert back is not None and time.monotonic() - t1 < 0.3
+    assert back.status & Status.WDT_TRIPPED and back.ao_applied == (0, 0)
+    assert node.state == codec.STATE_OPERATIONAL
+    assert daq.clear_faults() == 0
+    assert daq.exchange(ao).ao_applied == ao
+    assert daq.stats.heartbeat_losses == 1 and daq.stats.reconnects == 1

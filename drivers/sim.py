@@ -34,22 +34,21 @@ class SimDAQ(DAQ):
 
     def __init__(self, plant: CoupledTanks | None = None, *, period_s: float = 0.1,
                  realtime: bool = False, seed: int = 1, noise_cm: float = 0.05,
-                 watchdog_ms: int = 0):
+                 watchdog_ms: int = 0, sensor: SensorModel | None = None):
         super().__init__()
         self.plant = plant if plant is not None else CoupledTanks()
         self.period_s = float(period_s)
         self.realtime = bool(realtime)
         self.board = TankDAQBoard(self.plant, lockstep_period_s=None if realtime else period_s,
-                                  seed=seed, sensor=SensorModel(noise_cm=noise_cm))
+                                  seed=seed, sensor=sensor or SensorModel(noise_cm=noise_cm))
         self.watchdog_ms = int(watchdog_ms)
         self._info: DeviceInfo | None = None
         self._fast = None
 
     @classmethod
     def from_config(cls, cfg: Any, *, realtime: bool = False) -> SimDAQ:
-        noise = cfg.plant.noise_cm if cfg.daq.sim.noise else 0.0
         return cls(CoupledTanks.from_config(cfg), period_s=cfg.loop.period_s, realtime=realtime,
-                   seed=cfg.daq.sim.seed, noise_cm=noise)
+                   seed=cfg.daq.sim.seed, sensor=sensor_from_config(cfg))
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> DeviceInfo:
@@ -128,3 +127,11 @@ class SimDAQ(DAQ):
         """READ_STATUS: (status, uptime_ms, rx_crc_errors, wdt_trips)."""
         self.stats.requests += 1
         return self.board.read_status()
+
+
+def sensor_from_config(cfg: Any) -> SensorModel:
+    """The simulated board's sensors: its true calibration ([daq.sim]) and the noise."""
+    sim = cfg.daq.sim
+    return SensorModel(zero_counts=tuple(sim.sensor_zero_counts),
+                       span_counts=tuple(sim.sensor_span_counts),
+                       noise_cm=cfg.plant.noise_cm if sim.noise else 0.0)

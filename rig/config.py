@@ -71,6 +71,11 @@ class SimConfig:
 
     seed: int = _f(1, "random seed of the sensor noise", lo=0)
     noise: bool = _f(True, "add level-sensor noise and quantisation")
+    sensor_zero_counts: list = _f([410.0, 410.0, 410.0, 410.0], "the simulated board's true "
+                                  "ADC counts at 0 cm, per tank (what calibration finds)",
+                                  lo=0, hi=4095, length=4)
+    sensor_span_counts: list = _f([3276.0, 3276.0, 3276.0, 3276.0], "the simulated board's "
+                                  "true ADC counts for 30 cm, per tank", lo=1, hi=4095, length=4)
 
 
 @dataclass(frozen=True)

@@ -156,6 +156,7 @@ class CoupledTanks:
         self._w = 1  # next write index; [0] holds the initial segment
         self._r = 0  # oldest segment that may still be needed
         self._levels = (0.0, 0.0, 0.0, 0.0)
+        self._held: dict[int, float] = {}
         self._update_levels()
 
     # ------------------------------------------------------------------ sim.board.Plant
@@ -254,12 +255,38 @@ class CoupledTanks:
                 h4 = 0.0
             elif h4 > top:
                 h4 = top
+        if self._held:  # a simulated hand holds these levels (commissioning, tests)
+            held = self._held
+            h1 = held.get(0, h1)
+            head2 = held[1] + self._z2 if 1 in held else head2
+            h3 = held.get(2, h3)
+            h4 = held.get(3, h4)
         self._h1, self._head2, self._h3, self._h4 = h1, head2, h3, h4
         self.t = t + dt
         l2 = head2 - self._z2
         self._levels = (h1, l2 if l2 > 0.0 else 0.0, h3, h4)
 
     # ------------------------------------------------------------------ helpers
+    def hold(self, tank: int, level_cm: float | None) -> None:
+        """Hold tank `tank` (1-based) at this level whatever flows in or out (a hand on a
+        float, a closed outlet and a bucket...), or release it with None. The `rig check
+        --calibrate` of the simulated rig uses it to put the water at known levels."""
+        i = tank - 1
+        if level_cm is None:
+            self._held.pop(i, None)
+            return
+        lv = min(max(float(level_cm), 0.0), TANK_HEIGHT_CM)
+        self._held[i] = lv
+        if i == 0:
+            self._h1 = lv
+        elif i == 1:
+            self._head2 = lv + self._z2
+        elif i == 2:
+            self._h3 = lv
+        else:
+            self._h4 = lv
+        self._update_levels()
+
     def _update_levels(self) -> None:
         l2 = self._head2 - self._z2
         self._levels = (self._h1, l2 if l2 > 0.0 else 0.0, self._h3, self._h4)

@@ -27,6 +27,16 @@ def adapter():
         yield a
 
 
+def _eventually(cond, timeout: float = 1.0) -> bool:
+    """python-can's slcan writes its commands without waiting for the answers."""
+    t_end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > t_end:
+            return False
+        time.sleep(0.005)
+    return True
+
+
 def _ask(port: serial.Serial, line: bytes) -> bytes:
     port.write(line + b"\r")
     out = b""
@@ -79,7 +89,7 @@ def test_lawicel_commands_on_the_pty(adapter):
 def test_python_can_slcan_interface_talks_to_it(adapter):
     with can.Bus(interface="slcan", channel=adapter.port, bitrate=250000, **SLCAN) as host, \
             can.Bus(interface="virtual", channel=adapter.bus_channel) as bus:
-        assert adapter.is_open and adapter.bitrate == 250000
+        assert _eventually(lambda: adapter.is_open) and adapter.bitrate == 250000
         assert host.get_version(1.0) == (10, 13)
         assert host.get_serial_number(1.0) == "TKDA"
         host.send(can.Message(arbitration_id=0x201, data=b"\x01\x02\x03\x04\x05\x06\x07\x08",
@@ -89,7 +99,7 @@ def test_python_can_slcan_interface_talks_to_it(adapter):
         bus.send(can.Message(arbitration_id=0x181, data=b"\xff\x00", is_extended_id=False))
         got = host.recv(1.0)
         assert got.arbitration_id == 0x181 and bytes(got.data) == b"\xff\x00"
-    assert not adapter.is_open  # python-can closes the channel on shutdown
+    assert _eventually(lambda: not adapter.is_open)  # python-can closes it on shutdown
 
 
 @pytest.fixture

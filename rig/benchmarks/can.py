@@ -1,0 +1,132 @@
+"""rig bench can: lock-step exchanges per second over the CAN backends, and the codec's cost."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "lock-step exchanges per second over the CAN backends (virtual bus, slcan on a pty)"
+DESCRIPTION = """Runs the whole CAN stack in lock-step (the simulated plant advances one period
+per PUMP_CMD, so nothing waits for the clock) for --seconds per transport and prints
+exchanges per second and the round-trip times:
+
+  virtual  CanDAQ -> python-can virtual bus -> sim.can_node.CanNode -> board + plant
+  slcan    CanDAQ -> python-can slcan -> pty -> sim.slcan_adapter -> virtual bus -> node
+
+and the per-frame cost of the wire codec: drivers.can_codec's layouts compiled from the DBC
+against cantools' own Message.encode / decode (the reason the codec compiles them)."""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seconds", type=float, default=3.0,
+                   help="how long each transport runs (default 3)")
+    p.add_argument("--transports", default="virtual,slcan",
+                   help="comma-separated subset of virtual,slcan (default both)")
+    p.add_argument("--codec-n", type=int, default=20000,
+                   help="frames per codec timing (default 20000, 0 to skip)")
+
+
+def _codec_figures(n: int) -> dict:
+    import timeit
+
+    from drivers import can_codec as codec
+
+    db = codec.database()
+    pump = db.get_message_by_name("PUMP_CMD")
+    status = db.get_message_by_name("STATUS")
+    st = codec.encode_status(3, 0x15, 100, 200, 7)
+    lv = codec.encode_levels((410, 1000, 2000, 3686))
+    levels = db.get_message_by_name("LEVELS")
+    pv = pump.decode(codec.encode_pump_cmd(100, 200, 5, 0))
+
+    def cantools_pump() -> bytes:  # what encoding through cantools costs, crc8 included
+        body = pump.encode(pv)
+        return body[:7] + bytes((codec.crc8(body[:7]),))
+
+    def cantools_status() -> dict:
+        codec.crc8(st[:7])
+        return status.decode(st)
+
+    def us(fn) -> float:
+        return timeit.timeit(fn, number=n) / n * 1e6
+
+    fast = {"encode_pump_cmd": us(lambda: codec.encode_pump_cmd(100, 200, 5, 0)),
+            "decode_status": us(lambda: codec.decode_status(st)),
+            "decode_levels": us(lambda: codec.decode_levels(lv))}
+    slow = {"encode_pump_cmd": us(cantools_pump), "decode_status": us(cantools_status),
+            "decode_levels": us(lambda: levels.decode(lv))}
+    return {"compiled_us": fast, "cantools_us": slow,
+            "host_per_exchange_us": {"compiled": sum(fast.values()),
+                                     "cantools": sum(slow.values())}}
+
+
+def _run_transport(name: str, seconds: float) -> dict:
+    import itertools
+    import statistics
+    import time
+
+    from drivers.can import CanDAQ
+    from sim.board import TankDAQBoard
+    from sim.can_node import CanNode
+    from sim.slcan_adapter import SlcanAdapter
+    from sim.tanks import CoupledTanks
+
+    channel = f"bench-can-{name}-{time.monotonic_ns()}"
+    board = TankDAQBoard(CoupledTanks(), lockstep_period_s=0.01)
+    node = CanNode(board, channel=channel).start()
+    adapter = None
+    try:
+        if name == "slcan":
+            adapter = SlcanAdapter(channel).start()
+            daq = CanDAQ(interface="slcan", channel=adapter.port, period_s=0.05,
+                         bus_kwargs={"sleep_after_open": 0})
+        else:
+            daq = CanDAQ(channel=channel, period_s=0.05)
+        with daq:
+            rtts = []
+            ao = (1200, 600)
+            t0 = time.perf_counter()
+            t_end = t0 + seconds
+            for i in itertools.count():
+                rtts.append(daq.exchange(ao).rtt_s)
+                if i % 64 == 0 and time.perf_counter() > t_end:
+                    break
+            elapsed = time.perf_counter() - t0
+            stats = daq.stats.as_dict()
+    finally:
+        if adapter is not None:
+            adapter.stop()
+        node.stop()
+    rtts.sort()
+    n = len(rtts)
+    return {"exchanges": n, "seconds": elapsed, "exchanges_per_s": n / elapsed,
+            "rtt_us": {"p50": statistics.median(rtts) * 1e6, "p99": rtts[int(0.99 * (n - 1))] * 1e6,
+                       "max": rtts[-1] * 1e6},
+            "timeouts": stats["timeouts"], "crc_errors": stats["crc_errors"]}
+
+
+def run(args: argparse.Namespace) -> tuple[dict, str]:
+    from rig.errors import RigError
+
+    transports = [t.strip() for t in args.transports.split(",") if t.strip()]
+    unknown = set(transports) - {"virtual", "slcan"}
+    if unknown:
+        raise RigError(f"--transports: unknown {', '.join(sorted(unknown))}; "
+                       "choose from virtual, slcan")
+    result: dict = {"transports": {}}
+    lines = [f"CAN lock-step exchanges ({args.seconds:g} s each, PUMP_CMD -> LEVELS + STATUS)"]
+    for t in transports:
+        r = _run_transport(t, args.seconds)
+        result["transports"][t] = r
+        q = r["rtt_us"]
+        lines.append(f"  {t:8s} {r['exchanges_per_s']:8.0f} exchanges/s   rtt p50 "
+                     f"{q['p50']:6.0f} us  p99 {q['p99']:6.0f} us  max {q['max'] / 1e3:6.2f} ms   timeouts "
+                     f"{r['timeouts']}")
+    if args.codec_n > 0:
+        c = _codec_figures(args.codec_n)
+        result["codec"] = c
+        lines.append("codec, per frame (us): compiled from the DBC vs cantools encode/decode")
+        for k in c["compiled_us"]:
+            lines.append(f"  {k:16s} {c['compiled_us'][k]:6.2f}  vs {c['cantools_us'][k]:6.2f}")
+        h = c["host_per_exchange_us"]
+        lines.append(f"  host, one exchange: {h['compiled']:.1f} us vs {h['cantools']:.1f} us")
+    return result, "\n".join(lines)

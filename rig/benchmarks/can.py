@@ -119,8 +119,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         result["transports"][t] = r
         q = r["rtt_us"]
         lines.append(f"  {t:8s} {r['exchanges_per_s']:8.0f} exchanges/s   rtt p50 "
-                     f"{q['p50']:6.0f} us  p99 {q['p99']:6.0f} us  max {q['max'] / 1e3:6.2f} ms   timeouts "
-                     f"{r['timeouts']}")
+                     f"{q['p50']:6.0f} us  p99 {q['p99']:6.0f} us  "
+                     f"max {q['max'] / 1e3:6.2f} ms   timeouts {r['timeouts']}")
     if args.codec_n > 0:
         c = _codec_figures(args.codec_n)
         result["codec"] = c

@@ -76,10 +76,20 @@ from rig.clock import Clock
 from rig.policy import Policy
 from rig.rt import RealtimeSettings
 from rig.safety import Supervisor, Violation
-from rig.sample import INDEX, N_FIELDS, SAMPLE_FIELDS
+from rig.sample import N_FIELDS, SAMPLE_FIELDS
 from rig.sink import SampleSink
 
 NAN = math.nan
+
+# The hot path builds each row as a list literal in this order; fail at import, not silently,
+# if rig.sample changes.
+_ROW_ORDER = ("t_s", "cycle", "wall_ns", "experiment", "level1_cm", "level2_cm", "level3_cm",
+              "level4_cm", "level1_counts", "level2_counts", "level3_counts", "level4_counts",
+              "pump1_cmd_v", "pump2_cmd_v", "pump1_applied_v", "pump2_applied_v", "setpoint_cm",
+              "r_prime", "dhat", "u", "status", "lateness_us", "compute_us", "rtt_us", "missed")
+if SAMPLE_FIELDS != _ROW_ORDER:  # pragma: no cover
+    raise ImportError("rig.loop builds rows in the old rig.sample.SAMPLE_FIELDS order: update "
+                      "ControlLoop._periods and _ROW_ORDER")
 
 
 @dataclass
@@ -131,6 +141,9 @@ class ControlLoop:
         self.h = float(cfg.loop.period_s)
         info = daq.describe()
         self.n_ai, self.n_ao = info.n_ai, info.n_ao
+        if (self.n_ai, self.n_ao) != (4, 2):
+            raise DAQError(f"the control loop drives a TankDAQ with 4 sensors and 2 pumps; this "
+                           f"device has {self.n_ai} and {self.n_ao}")
         self.supervisor = supervisor or Supervisor(cfg.safety, calibration, self.h,
                                                    n_ai=self.n_ai, n_ao=self.n_ao)
         self.zero_on_exit = zero_on_exit
@@ -201,32 +214,24 @@ class ControlLoop:
     # ------------------------------------------------------------------ the periods
     def _periods(self, policy: Policy, n_total: int, experiment: int, data: array
                  ) -> tuple[Violation | None, str, int, int]:
+        """The periods of one run. Written for speed (virtual time runs >= 100 000 periods
+        per second): locals only, the 4 sensors and 2 pumps of the TankDAQ unrolled, the row
+        built as one list literal in SAMPLE_FIELDS order."""
         h = self.h
         clock, daq, sup, sink, cal = self.clock, self.daq, self.supervisor, self.sink, self.cal
-        wait_until, now, wall_ns = clock.wait_until, clock.now, clock.wall_ns
+        wait_until, now = clock.wait_until, clock.now
+        wall_off = clock.wall_ns(0.0)  # wall_ns(t) = t * 1e9 + wall_off on both clocks
         exchange = daq.exchange
         check, limit = sup.check, sup.limit
         push, extend = sink.push, data.extend
         perf = time.perf_counter
         realtime = clock.realtime
-        n_ai, n_ao = self.n_ai, self.n_ao
-        # calibration as plain per-channel floats (the hot path avoids tuple comprehensions)
-        zc = [float(v) for v in cal.level_zero_counts[:n_ai]]
-        gc = [TANK_HEIGHT_CM / float(v) for v in cal.level_span_counts[:n_ai]]
-        fs = [float(v) for v in cal.pump_full_scale_v[:n_ao]]
-        vtoc = [DAC_MAX / v for v in fs]
-        ctov = [v / DAC_MAX for v in fs]
-        i_lv = INDEX["level1_cm"]
-        i_ct = INDEX["level1_counts"]
-        i_cmd = INDEX["pump1_cmd_v"]
-        i_app = INDEX["pump1_applied_v"]
-        i_t, i_cyc, i_wall = INDEX["t_s"], INDEX["cycle"], INDEX["wall_ns"]
-        i_exp = INDEX["experiment"]
-        i_sp, i_rp, i_dh, i_u = INDEX["setpoint_cm"], INDEX["r_prime"], INDEX["dhat"], INDEX["u"]
-        i_st, i_lat, i_comp, i_rtt, i_mis = (INDEX["status"], INDEX["lateness_us"],
-                                             INDEX["compute_us"], INDEX["rtt_us"], INDEX["missed"])
-        row = [NAN] * N_FIELDS
-        row[i_exp] = float(experiment)
+        z0, z1, z2, z3 = (float(v) for v in cal.level_zero_counts[:4])
+        g0, g1, g2, g3 = (TANK_HEIGHT_CM / float(v) for v in cal.level_span_counts[:4])
+        fs0, fs1 = (float(v) for v in cal.pump_full_scale_v[:2])
+        vc0, vc1 = DAC_MAX / fs0, DAC_MAX / fs1  # volts -> counts
+        cv0, cv1 = fs0 / DAC_MAX, fs1 / DAC_MAX  # counts -> volts
+        expf = float(experiment)
         cycle0 = self._cycle
         ao = self._ao
         link_failure = sup.link_failure
@@ -271,47 +276,38 @@ class ControlLoop:
             if not started:
                 started = True
                 status = self._first_status(raw, t_s)
-                sup.reset(tuple(a * ctov[i] for i, a in enumerate(raw.ao_applied)))
+                sup.reset(cal.pump_volts(raw.ao_applied))
             v = check(t_s, cycle0 + k, ai, status, missed)
             if v is not None:
                 self._trip(v, t_s)
-                self._fill_trip_row(row, raw, t_s, cycle0 + k, wall_ns(wake), late, tx - tw,
-                                    missed)
+                row = self._trip_row(raw, t_s, cycle0 + k, int(wake * 1e9) + wall_off, late,
+                                     tx - tw, missed, expf)
                 extend(row)
                 push(row)
                 return v, "trip", k + 1, missed_total
-            levels = [(ai[i] - zc[i]) * gc[i] for i in range(n_ai)]
-            applied = raw.ao_applied
-            applied_v = [applied[i] * ctov[i] for i in range(n_ao)]
+            a0, a1, a2, a3 = ai
+            levels = ((a0 - z0) * g0, (a1 - z1) * g1, (a2 - z2) * g2, (a3 - z3) * g3)
+            p0, p1 = raw.ao_applied
+            applied_v = (p0 * cv0, p1 * cv1)
             reading = Reading(raw, levels, applied_v)
             if not policy_started:
                 policy_started = True
                 policy.start(reading)
             cmd = step(t_s, reading)
             volts = limit(list(cmd.pumps_v), t_s)
-            for i in range(n_ao):
-                c = int(volts[i] * vtoc[i] + 0.5)
-                ao[i] = 0 if c < 0 else DAC_MAX if c > DAC_MAX else c
+            u0, u1 = volts
+            c = int(u0 * vc0 + 0.5)  # limit() keeps volts >= 0: int() rounds like floor
+            ao[0] = c if c <= DAC_MAX else DAC_MAX
+            c = int(u1 * vc1 + 0.5)
+            ao[1] = c if c <= DAC_MAX else DAC_MAX
             tc = perf()
-            # the row
-            row[i_t] = t_s
-            row[i_cyc] = cycle0 + k
-            row[i_wall] = wall_ns(wake)
-            for i in range(n_ai):
-                row[i_lv + i] = levels[i]
-                row[i_ct + i] = ai[i]
-            for i in range(n_ao):
-                row[i_cmd + i] = volts[i]
-                row[i_app + i] = applied_v[i]
-            row[i_sp] = cmd.setpoint_cm
-            row[i_rp] = cmd.r_prime
-            row[i_dh] = cmd.dhat
-            row[i_u] = cmd.u
-            row[i_st] = status
-            row[i_lat] = late * 1e6 if realtime else 0.0
-            row[i_comp] = (tc - tw - (tx - tw)) * 1e6
-            row[i_rtt] = (tx - tw) * 1e6
-            row[i_mis] = missed
+            rtt = tx - tw
+            # one row, in rig.sample.SAMPLE_FIELDS order (checked at import, _ROW_ORDER)
+            row = [t_s, cycle0 + k, int(wake * 1e9) + wall_off, expf,
+                   levels[0], levels[1], levels[2], levels[3], a0, a1, a2, a3,
+                   u0, u1, applied_v[0], applied_v[1],
+                   cmd.setpoint_cm, cmd.r_prime, cmd.dhat, cmd.u, status,
+                   late * 1e6 if realtime else 0.0, (tc - tx) * 1e6, rtt * 1e6, missed]
             extend(row)
             push(row)
             missed = 0
@@ -341,26 +337,13 @@ class ControlLoop:
             status = status & ~int(Status.WDT_TRIPPED)
         return status
 
-    def _fill_trip_row(self, row, raw, t_s, cycle, wall, late, rtt, missed) -> None:
-        cal = self.cal
-        levels = cal.levels_cm(raw.ai)
-        applied = cal.pump_volts(raw.ao_applied)
-        row[INDEX["t_s"]] = t_s
-        row[INDEX["cycle"]] = cycle
-        row[INDEX["wall_ns"]] = wall
-        for i in range(self.n_ai):
-            row[INDEX["level1_cm"] + i] = levels[i]
-            row[INDEX["level1_counts"] + i] = raw.ai[i]
-        for i in range(self.n_ao):
-            row[INDEX["pump1_cmd_v"] + i] = 0.0
-            row[INDEX["pump1_applied_v"] + i] = applied[i]
-        for name in ("setpoint_cm", "r_prime", "dhat", "u"):
-            row[INDEX[name]] = NAN
-        row[INDEX["status"]] = raw.status
-        row[INDEX["lateness_us"]] = late * 1e6 if self.clock.realtime else 0.0
-        row[INDEX["compute_us"]] = 0.0
-        row[INDEX["rtt_us"]] = rtt * 1e6
-        row[INDEX["missed"]] = missed
+    def _trip_row(self, raw, t_s, cycle, wall, late, rtt, missed, expf) -> list:
+        """The row of the period that tripped: its inputs, commands 0 (what went out)."""
+        levels = self.cal.levels_cm(raw.ai)
+        applied = self.cal.pump_volts(raw.ao_applied)
+        return [t_s, cycle, wall, expf, *levels[:4], *raw.ai[:4], 0.0, 0.0, *applied[:2],
+                NAN, NAN, NAN, NAN, raw.status, late * 1e6 if self.clock.realtime else 0.0,
+                0.0, rtt * 1e6, missed]
 
     def _trip(self, v: Violation, t_s: float) -> None:
         self._safe_stop()

@@ -75,7 +75,15 @@ class Supervisor:
         self._stuck_periods = (max(1, round(safety.stuck_s / self.h)) if safety.stuck_s > 0
                                else 0)
         self._pmax = [float(v) for v in safety.pump_max_v[:n_ao]]
+        self._pmax0, self._pmax1 = (self._pmax + [0.0, 0.0])[:2]
         self._slew = safety.pump_slew_v_per_s * self.h  # V per period
+        # fast path: the per-channel band that passes every range and level rule at once, and
+        # the largest count step that passes the rate rule over one period
+        self._fast = n_ai == 4 and n_ao == 2
+        self._lo_ok = tuple(max(self._cmin, self._lo_counts[i]) for i in range(n_ai))
+        self._hi_ok = tuple(min(self._cmax, self._hi_counts[i]) for i in range(n_ai))
+        self._step_ok = tuple((self._max_rate * self.h + self._margin) / self._cm_per_count[i]
+                              for i in range(n_ai))
         self._emit = emit or (lambda kind, message, t_s, **data: None)
         self.reset()
 
@@ -91,6 +99,7 @@ class Supervisor:
         self._warned: set[str] = set()
         self._last_v = list(pumps_v) if pumps_v is not None else [0.0] * self.n_ao
         self._limiting = [0] * self.n_ao  # periods in the current limiting streak
+        self._any_limiting = False
         self.limited_periods = 0
         self.warnings = 0
 
@@ -100,7 +109,41 @@ class Supervisor:
     # ------------------------------------------------------------------ per period
     def check(self, t_s: float, cycle: int, ai, status: int, missed: int) -> Violation | None:
         """One period's reading (raw counts and status) and how many periods were skipped
-        just before it. Returns the violation to trip on, or None."""
+        just before it. Returns the violation to trip on, or None.
+
+        Fast path (every period of a healthy run): no status bit, no skipped period, every
+        channel inside its combined range/level band and within its per-period step.
+        Anything else goes through the full rule-by-rule check below."""
+        prev = self._prev_ai
+        if (self._fast and not status & 0x0F and not missed and prev is not None
+                and cycle == self._prev_cycle + 1):
+            a0, a1, a2, a3 = ai
+            p0, p1, p2, p3 = prev
+            lo0, lo1, lo2, lo3 = self._lo_ok
+            hi0, hi1, hi2, hi3 = self._hi_ok
+            t0, t1, t2, t3 = self._step_ok
+            if (lo0 <= a0 <= hi0 and lo1 <= a1 <= hi1 and lo2 <= a2 <= hi2 and lo3 <= a3 <= hi3
+                    and -t0 <= a0 - p0 <= t0 and -t1 <= a1 - p1 <= t1 and -t2 <= a2 - p2 <= t2
+                    and -t3 <= a3 - p3 <= t3 and (not self._stuck_periods
+                                                  or self._not_stuck(cycle, ai, prev))):
+                self._link_fail = 0
+                self._prev_ai = ai
+                self._prev_cycle = cycle
+                return None
+        return self._check_slow(t_s, cycle, ai, status, missed)
+
+    def _not_stuck(self, cycle: int, ai, prev) -> bool:
+        same = self._same_since
+        sp = self._stuck_periods
+        for i in range(self.n_ai):
+            if ai[i] != prev[i]:
+                same[i] = cycle
+            elif cycle - same[i] >= sp:
+                return False
+        return True
+
+    def _check_slow(self, t_s: float, cycle: int, ai, status: int, missed: int
+                    ) -> Violation | None:
         self._link_fail = 0
         if status & 0x0F:
             v = self._status_violation(status)
@@ -166,6 +209,19 @@ class Supervisor:
 
     def limit(self, volts: list[float], t_s: float) -> list[float]:
         """Limit the command in place to [0, pump_max_v] and the slew rate; returns it."""
+        if self._fast and not self._any_limiting:
+            v0, v1 = volts
+            l0, l1 = self._last_v
+            s = self._slew
+            if (0.0 <= v0 <= self._pmax0 and 0.0 <= v1 <= self._pmax1 and -s <= v0 - l0 <= s
+                    and -s <= v1 - l1 <= s):
+                self._last_v = volts
+                return volts
+        volts = self._limit_slow(volts, t_s)
+        self._any_limiting = any(self._limiting)
+        return volts
+
+    def _limit_slow(self, volts: list[float], t_s: float) -> list[float]:
         last = self._last_v
         slew = self._slew
         for i in range(self.n_ao):

@@ -15,7 +15,7 @@ the master side of a pty in a thread; the host opens the slave side like any ser
 
 API
 - `SerialDevice(board, link_dir=None, *, name=..., seed=0, byte_error_rate=0.0,
-  request_error_rate=0.0, nack_locked_outputs=False, record=False)`.
+  request_error_rate=0.0, nack_locked_outputs=False, record=False, priority=0)`.
 - `.start()` / `.stop()` (or use it as a context manager); `.port`: where to connect. With
   `link_dir`, `.port` is a stable symlink `link_dir/name` (like udev's /dev/serial/by-id),
   retargeted to the new /dev/pts/N on every replug and removed while unplugged; without it,
@@ -38,6 +38,9 @@ Like most UART firmware, the device discards a partial frame when the line stays
 `idle_flush_s` (default 2 ms): a corrupted LEN cannot make it swallow the host's next request.
 A background thread calls `board.poll()` every `poll_s` (10 ms) so the watchdog zeroes the
 pumps even when the host has died and nothing arrives.
+
+`priority > 0` runs the serving thread SCHED_FIFO at that priority when the OS allows it
+(`.priority_error` says why not), so that a loaded host does not make the "board" late.
 
 `nack_locked_outputs=True` models a firmware variant that refuses (NACK 5) an EXCHANGE asking
 non-zero outputs while WDT_TRIPPED or ESTOP is latched, instead of applying 0 and answering.
@@ -89,7 +92,8 @@ class SerialDevice:
     def __init__(self, board: TankDAQBoard, link_dir: str | os.PathLike | None = None, *,
                  name: str | None = None, seed: int = 0, byte_error_rate: float = 0.0,
                  request_error_rate: float = 0.0, nack_locked_outputs: bool = False,
-                 record: bool = False, idle_flush_s: float = 0.002, poll_s: float = 0.01):
+                 record: bool = False, idle_flush_s: float = 0.002, poll_s: float = 0.01,
+                 priority: int = 0):
         self.board = board
         self.link_dir = Path(link_dir) if link_dir is not None else None
         self.name = name or f"tankdaq-s-{board.identity.device_id:08x}"
@@ -98,6 +102,8 @@ class SerialDevice:
         self.nack_locked_outputs = nack_locked_outputs
         self.idle_flush_s = idle_flush_s
         self.poll_s = poll_s
+        self.priority = priority
+        self.priority_error: str | None = None
         self.stats = DeviceStats()
         self.record: collections.deque | None = (
             collections.deque(maxlen=1_000_000) if record else None)
@@ -218,6 +224,7 @@ class SerialDevice:
 
     # ------------------------------------------------------------------ threads
     def _poll(self) -> None:
+        self._realtime()
         while not self._stop.wait(self.poll_s):
             with contextlib.suppress(Exception):  # a plant error must not kill the watchdog
                 self.board.poll()
@@ -227,7 +234,17 @@ class SerialDevice:
             elif not want_unplugged and not self.plugged:
                 self.replug()
 
+    def _realtime(self) -> None:
+        if self.priority > 0:
+            # Like a real board's firmware, answer promptly whatever else the host runs. Both
+            # threads: a normal-priority one preempted while holding the GIL would stall it.
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+            except (OSError, AttributeError) as e:
+                self.priority_error = str(e)
+
     def _serve(self) -> None:
+        self._realtime()
         while not self._stop.is_set():
             master = self._master
             fds = [self._wake_r] + ([master] if master is not None else [])

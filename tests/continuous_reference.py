@@ -31,11 +31,15 @@ class ContinuousFopdt:
     def advance(self, v: float) -> float:
         t0, t1 = self.t, self.t + self.h
         self.segments.append((t0, v))
-        # segments as seen by the lag: start + tau
+        # segments as seen by the lag: start + tau; only those reaching [t0, t1) matter,
+        # and the deque is pruned so that the first one is active at t0
         t = t0
-        segs = list(self.segments)
-        for i, (s, val) in enumerate(segs):
+        segs = self.segments
+        for i in range(len(segs)):
+            s, val = segs[i]
             start = s + self.tau
+            if start >= t1:
+                break
             end = segs[i + 1][0] + self.tau if i + 1 < len(segs) else math.inf
             a, b = max(start, t), min(end, t1)
             if b > a:

@@ -127,7 +127,7 @@ class CanDAQ(DAQ):
         c = cfg.daq.can
         return cls(interface=c.interface, channel=c.channel, bitrate=c.bitrate, node=c.node,
                    heartbeat_timeout_s=c.heartbeat_timeout_s, period_s=cfg.loop.period_s,
-                   auto_clear=getattr(c, "auto_clear", "never"))
+                   auto_clear=c.auto_clear)
 
     # ------------------------------------------------------------------ lifecycle
     def _where(self) -> str:
@@ -393,7 +393,7 @@ class CanDAQ(DAQ):
         elif msg.arbitration_id == self.ids.heartbeat:
             self._on_heartbeat(bytes(msg.data))
         elif msg.arbitration_id == self.ids.levels:
-            self.stats.stale_frames += 1
+            self._stale("LEVELS arrived outside an exchange (a late answer)")
         elif msg.arbitration_id == self.ids.status:
             try:
                 codec.decode_status(msg.data)

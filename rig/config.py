@@ -63,6 +63,9 @@ class CanConfig:
     node: int = _f(1, "TankDAQ node id", lo=1, hi=15)
     heartbeat_timeout_s: float = _f(0.35, "declare the node lost after this long without heartbeat",
                                     lo=0.05, lo_open=False)
+    auto_clear: str = _f("never", "clear a latched WDT_TRIPPED by itself: never, found at open, "
+                         "or also after a reconnect (ESTOP never)",
+                         choices=("never", "open", "reconnect"))
 
 
 @dataclass(frozen=True)
@@ -191,10 +194,11 @@ class TuningConfig:
 
     iterations: int = _f(10, "IFT iterations", lo=0, hi=100)
     method: str = _f("best", "IFT method", choices=("best", "paper"))
-    excitation_cm: float = _f(1.0, "amplitude of the IFT excitation r', in cm around y0", lo=0.0,
-                              lo_open=True, hi=10.0)
+    excitation_cm: float = _f(1.0, "IFT excitation: expected peak level deviation from y0, cm",
+                              lo=0.0, lo_open=True, hi=10.0)
     experiment_s: float = _f(300.0, "length of one IFT experiment", lo=1.0)
-    settle_s: float = _f(60.0, "settling time between experiments", lo=0.0)
+    settle_s: float = _f(500.0, "settling time before each experiment, at least (the first "
+                         "of a run: 3 times; the level must also be steady)", lo=0.0)
     max_step: float = _f(0.5, "largest relative change of k, T, tau per iteration", lo=0.0,
                          lo_open=True, hi=10.0)
     min_rs_margin: float = _f(0.0, "smallest robust-stability margin allowed on the rig "
@@ -203,10 +207,10 @@ class TuningConfig:
     disturbance_v: float = _f(1.5, "evaluation input disturbance on the disturbance pump, V "
                               "(sim: 1.5 V on pump 1 = 0.35 V on pump 2)",
                               lo=-12.0, hi=12.0)
-    excitation_period_s: float = _f(100.0, "period of the square-wave IFT excitation, s",
+    excitation_period_s: float = _f(20.0, "period of the square-wave IFT excitation, s",
                                     lo=0.0, lo_open=True)
-    ref_peak_ratio: float = _f(2.0, "peak of the r' of experiments 2/3 (r' = y1, u1), scaled "
-                               "down to this times the excitation's peak", lo=0.0,
+    ref_peak_ratio: float = _f(1.5, "experiments 2/3 (r' = y1, u1) are scaled down to this "
+                               "times excitation_cm of expected peak level deviation", lo=0.0,
                                lo_open=True, hi=100.0)
     reg_kp: float = _f(0.05, "safe regulator (before identification): proportional gain, V/cm",
                        lo=0.0, hi=10.0)

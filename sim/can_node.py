@@ -44,7 +44,7 @@ from typing import Any
 import can
 
 from drivers import can_codec as codec
-from sim.board import DAC_MAX, TankDAQBoard
+from sim.board import DAC_MAX, WDT_TRIPPED, TankDAQBoard
 
 CAN_WATCHDOG_MS = 250  # fixed by the protocol in operational state
 HEARTBEAT_S = 0.1
@@ -75,6 +75,8 @@ class CanNode:
         self._t_us_last = 0
         self._t_us_wraps = 0
         self.error: BaseException | None = None  # what ended the thread, if not stop()
+        self.last_command_at = 0.0  # monotonic time of the last good PUMP_CMD
+        self.wdt_trips_at: list[float] = []  # when the node saw its watchdog trip
 
     # ------------------------------------------------------------------ public API
     def start(self) -> CanNode:
@@ -143,7 +145,7 @@ class CanNode:
                 if self._bus is not None:
                     self._close_bus()
                     self.injected["unplugs"] += 1
-                self.board.poll()  # the board keeps its watchdog running
+                self._poll()  # the board keeps its watchdog running
                 time.sleep(_POLL_S)
                 continue
             if self._bus is None:  # replugged: power-up of the CAN side
@@ -157,9 +159,16 @@ class CanNode:
                 if next_hb < now:
                     next_hb = now + self.heartbeat_s
             msg = self._bus.recv(timeout=max(0.0, min(next_hb - now, _POLL_S)))
-            self.board.poll()
+            self._poll()
             if msg is not None:
                 self._handle(msg)
+
+    def _poll(self) -> None:
+        b = self.board
+        before = b.latched & WDT_TRIPPED
+        b.poll()
+        if b.latched & WDT_TRIPPED and not before:
+            self.wdt_trips_at.append(time.monotonic())
 
     def _send(self, arbitration_id: int, data: bytes, *, error: bool = False) -> None:
         if self._bus is None:
@@ -229,6 +238,8 @@ class CanNode:
         if f.drop_prob and self._rng.random() < f.drop_prob:
             self.injected["dropped"] += 1
             return
+        self._poll()  # a command that comes too late still finds the watchdog tripped
+        self.last_command_at = time.monotonic()
         if cmd.flags & codec.FLAG_CLEAR_FAULTS:
             b.clear_faults()
         if cmd.flags & codec.FLAG_ESTOP:

@@ -243,21 +243,17 @@ def _unplug_cycle(daq: CanDAQ, board, node, seconds: float) -> dict:
     assert board.applied == list(ao)
     node.unplug()
     t_unplug = time.monotonic()
-    first_error = lost_at = wdt_at = None
+    first_error = None
     while time.monotonic() - t_unplug < seconds:
         t = time.monotonic()
         try:
             daq.exchange(ao)
-        except DeviceSilent:
-            first_error = first_error or t - t_unplug
-        except LinkLost:
-            first_error = first_error or t - t_unplug
-            lost_at = lost_at or t - t_unplug
+        except (DeviceSilent, LinkLost) as e:
+            first_error = first_error or (t - t_unplug, type(e))
         assert time.monotonic() - t < daq.exchange_timeout_s + 0.02
-        if wdt_at is None and board.latched & Status.WDT_TRIPPED:
-            wdt_at = time.monotonic() - t_unplug
-            assert board.applied == [0, 0]
         time.sleep(0.02)
+    applied_while_out = list(board.applied)
+    wdt_delay = node.wdt_trips_at[-1] - node.last_command_at if node.wdt_trips_at else None
     node.replug()
     t_replug = time.monotonic()
     back = None
@@ -267,7 +263,9 @@ def _unplug_cycle(daq: CanDAQ, board, node, seconds: float) -> dict:
             break
         except (DeviceSilent, LinkLost):
             time.sleep(0.02)
-    return {"first_error": first_error, "lost_at": lost_at, "wdt_at": wdt_at, "back": back,
+    lost = [e for e in daq.poll_events() if e.kind == "heartbeat_lost"]
+    return {"first_error": first_error, "wdt_delay": wdt_delay, "back": back,
+            "applied_while_out": applied_while_out, "lost_events": lost,
             "back_after": time.monotonic() - t_replug}
 
 
@@ -275,9 +273,14 @@ def _unplug_cycle(daq: CanDAQ, board, node, seconds: float) -> dict:
 def test_unplugged_for_2_s_watchdog_zeroes_pumps_and_driver_reconnects(rig):
     board, node, daq, _ = rig
     out = _unplug_cycle(daq, board, node, 2.0)
-    assert out["first_error"] < 0.05 + 0.03  # the first exchange after the unplug fails
-    assert 0.3 < out["lost_at"] < 0.35 + 0.1  # heartbeat loss reported at its timeout
-    assert 0.25 <= out["wdt_at"] < 0.35  # the node's CAN watchdog: 250 ms
+    # The first exchange after the unplug fails, within its timeout: reported at once.
+    assert out["first_error"][0] < 0.03 and out["first_error"][1] is DeviceSilent
+    # The loss is declared at the first failure after heartbeat_timeout_s (0.35 s).
+    (lost,) = out["lost_events"]
+    assert 0.35 < lost.data["silent_s"] < 0.35 + daq.exchange_timeout_s + 0.05
+    # The node's CAN watchdog tripped 250 ms after the last good PUMP_CMD, pumps to 0.
+    assert 0.25 <= out["wdt_delay"] < 0.25 + 0.02
+    assert out["applied_while_out"] == [0, 0] and board.wdt_trips == 1
     back = out["back"]
     assert back is not None and out["back_after"] < 0.3  # a heartbeat and an NMT start
     # Policy "never": the latched trip stays, pumps at 0, until the caller clears it.
@@ -288,8 +291,6 @@ def test_unplugged_for_2_s_watchdog_zeroes_pumps_and_driver_reconnects(rig):
     s = daq.stats
     assert s.heartbeat_losses == 1 and s.reconnects == 1 and s.nmt_starts == 2
     assert node.injected["power_ups"] == 2
-    kinds = [e.kind for e in daq.poll_events()]
-    assert kinds.index("timeout") < kinds.index("heartbeat_lost") < kinds.index("reconnected")
 
 
 def test_auto_clear_on_reconnect_policy():

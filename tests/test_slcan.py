@@ -177,7 +177,7 @@ def test_unplug_2_s_over_slcan(slcan_rig):
         time.sleep(0.02)
     node.unplug()  # the node leaves the bus; the USB adapter stays
     t0 = time.monotonic()
-    errors, wdt_at = [], None
+    errors = []
     while time.monotonic() - t0 < 2.0:
         t = time.monotonic()
         try:
@@ -185,12 +185,11 @@ def test_unplug_2_s_over_slcan(slcan_rig):
         except (DeviceSilent, LinkLost) as e:
             errors.append((t - t0, type(e)))
         assert time.monotonic() - t < daq.exchange_timeout_s + 0.02
-        if wdt_at is None and board.latched & Status.WDT_TRIPPED:
-            wdt_at = time.monotonic() - t0
         time.sleep(0.02)
-    assert errors[0][0] < 0.08 and errors[0][1] is DeviceSilent
+    assert errors[0][0] < 0.03 and errors[0][1] is DeviceSilent
     assert LinkLost in {k for _, k in errors}
-    assert 0.25 <= wdt_at < 0.35 and board.applied == [0, 0]
+    assert 0.25 <= node.wdt_trips_at[-1] - node.last_command_at < 0.25 + 0.02
+    assert board.applied == [0, 0]
     node.replug()
     t1 = time.monotonic()
     back = None

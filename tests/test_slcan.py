@@ -204,3 +204,30 @@ def test_unplug_2_s_over_slcan(slcan_rig):
     assert daq.clear_faults() == 0
     assert daq.exchange(ao).ao_applied == ao
     assert daq.stats.heartbeat_losses == 1 and daq.stats.reconnects == 1
+
+
+def test_start_can_device_slcan_free_running_tanks():
+    """The device `rig simdevice can` starts: real plant, free-running, reached by its pty."""
+    from rig import config
+    from sim.board import TankDAQBoard
+    from sim.can_device import start_can_device
+    from sim.tanks import CoupledTanks
+
+    board = TankDAQBoard(CoupledTanks(levels_cm=(10.0, 10.0, 5.0, 5.0)))  # free-running
+    with start_can_device(board, transport="slcan", node=2) as dev:
+        assert dev.interface == "slcan" and dev.channel.startswith("/dev/")
+        assert dev.connect_args()[-2:] == ["--node", "2"]
+        cfg = config.override(config.Config(), {**dev.connect_options(), "loop.period_s": 0.02})
+        daq = CanDAQ.from_config(cfg)
+        daq.bus_kwargs = SLCAN
+        with daq:
+            t_host = time.monotonic()
+            first = daq.exchange((0, 4095))
+            for _ in range(25):
+                time.sleep(0.02)
+                last = daq.exchange((0, 4095))
+            elapsed = time.monotonic() - t_host
+        assert last.ao_applied == (0, 4095) and last.status == 0
+        # Free-running: the device clock follows wall time (10 ms ticks).
+        assert abs((last.t_device_s - first.t_device_s) - elapsed) < 0.05
+        assert daq.stats.timeouts == 0

@@ -21,10 +21,11 @@ Why these actions: a latched device fault and a lost link leave nothing to contr
 always trip. The two actuator rules limit the command instead of tripping: a controller that
 saturates during a set-point step is normal operation, not a fault, and the limited value is
 what the controller's anti-windup sees (the loop feeds it the applied voltage next period).
-Every limiting streak is recorded as one event with its count.
+Each limiting streak (and each change of the limiting rule within it) is recorded as one
+event, and its end as another with the count of limited periods.
 
 `check()` returns None or a `Violation`; in `warn` mode a violation is recorded as an event
-(once per rule until it clears) and None is returned. The per-period cost is a few
+(once per rule and run) and None is returned. The per-period cost is a few
 comparisons per channel on plain ints and floats (the level limits are pre-converted to
 counts, so no conversion happens here).
 """
@@ -100,6 +101,7 @@ class Supervisor:
         self._last_v = list(pumps_v) if pumps_v is not None else [0.0] * self.n_ao
         self._limiting = [0] * self.n_ao  # periods in the current limiting streak
         self._any_limiting = False
+        self._limit_rule = [0] * self.n_ao  # 1 voltage limit, 2 slew rate
         self.limited_periods = 0
         self.warnings = 0
 
@@ -238,7 +240,8 @@ class Supervisor:
             elif d < -slew:
                 v, lim = last[i] - slew, 2
             if lim:
-                if not self._limiting[i]:
+                if not self._limiting[i] or self._limit_rule[i] != lim:
+                    self._limit_rule[i] = lim
                     self._emit("limit", f"pump {i + 1} command {volts[i]:.3f} V limited to "
                                f"{v:.3f} V ({'voltage limit' if lim == 1 else 'slew rate'})",
                                t_s, pump=i + 1, asked_v=volts[i], limited_v=v,
@@ -251,6 +254,7 @@ class Supervisor:
                            f"{self._limiting[i]} limited periods", t_s, pump=i + 1,
                            periods=self._limiting[i])
                 self._limiting[i] = 0
+                self._limit_rule[i] = 0
             last[i] = v
         return volts
 

@@ -60,13 +60,24 @@ MIN_SPAN_COUNTS = 300.0
 
 
 def channel_stats(samples: list[tuple[int, ...]], cal) -> dict:
-    """Per channel mean and standard deviation, in counts and in cm."""
+    """Per channel mean and noise, in counts and in cm.
+
+    The noise is the standard deviation about a fitted straight line, so that a tank that
+    drains or fills while it is read does not count its trend as sensor noise.
+    """
     n_ch = len(samples[0])
+    n = len(samples)
+    ks = range(n)
+    k_mean = (n - 1) / 2.0
+    skk = sum((k - k_mean) ** 2 for k in ks)
     mean_c, std_c, mean_cm, std_cm = [], [], [], []
     for i in range(n_ch):
         xs = [float(s[i]) for s in samples]
-        m = sum(xs) / len(xs)
-        var = sum((x - m) ** 2 for x in xs) / (len(xs) - 1) if len(xs) > 1 else 0.0
+        m = sum(xs) / n
+        sxy = sum((k - k_mean) * (x - m) for k, x in zip(ks, xs, strict=True))
+        slope = sxy / skk if skk else 0.0
+        res = [x - m - slope * (k - k_mean) for k, x in zip(ks, xs, strict=True)]
+        var = sum(r * r for r in res) / (n - 2) if n > 2 else 0.0
         sd = var ** 0.5
         gain = 30.0 / cal.level_span_counts[i]
         mean_c.append(m)

@@ -32,7 +32,9 @@ Methods
   backtracking rule driven by that unbiased cost: if the cost measured at the new theta rose
   by more than its noise, the step is rejected and halved from the previous theta (no extra
   experiments needed). Once steps are within the noise, gamma decays like 1/m (stochastic
-  approximation averaging), which lowers the final scatter.
+  approximation averaging), which lowers the final scatter. "Within the noise" is measured:
+  step_snr = N gn' R gn / (3 sigma^2), with sigma^2 the noise variance seen as the
+  difference of e1 and e1b (about 1 for a pure-noise step); below SNR_AVERAGE it averages.
 - Both: relative step limit per parameter (`max_step`), positivity, and the pre-experiment
   safeguard `check_theta`.
 
@@ -68,6 +70,10 @@ from rig.discrete import DelayLine, fopdt_response, lag, lag_ratio, pole
 from rig.errors import RigError
 
 METHODS = ("best", "paper")
+
+# best method: steps whose size is within this many times the noise expectation (step_snr)
+# are averaged with gamma = 1/(1 + m) instead of taken in full
+SNR_AVERAGE = 10.0
 
 
 class IftError(RigError):
@@ -304,7 +310,9 @@ class IftStep:
                 "next_theta": list(self.next_theta), "gradient": self.gradient.tolist(),
                 "R": self.R.tolist(), "cost": self.cost, "cost_unbiased": self.cost_unbiased,
                 "step": self.step.tolist(), "gamma": self.gamma, "accepted": self.accepted,
-                "reason": self.reason, **self.diagnostics}
+                "reason": self.reason,
+                **{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                   for k, v in self.diagnostics.items()}}
 
 
 def _limit_step(theta: np.ndarray, step: np.ndarray, max_step: float) -> tuple[np.ndarray, float]:
@@ -363,7 +371,13 @@ def ift_step(theta, records: Mapping[str, Record], *, h: float, lam: float = 1.0
         raise IftError("IFT: Gauss-Newton matrix is singular (no excitation?)") from None
     # the measurement noise seen in the residuals: half the mean square of e1 - e1b
     noise_var = float(np.mean((ey1 - ey) ** 2) / 2) if method == "best" else math.nan
-    diag = {"noise_var": noise_var, "residual_rms": float(np.sqrt(np.mean(ey ** 2))),
+    if method == "best":
+        noise_var += float(np.mean((d1 - ed) ** 2) / 2)
+    # Mahalanobis size of the step against what the noise alone would produce (about 1 when
+    # the step is noise: E[gn' R gn] ~ 3 noise_var / N for white residual noise)
+    step_snr = float(n * gn @ R @ gn / (3 * noise_var)) if noise_var > 0 else math.inf
+    diag = {"noise_var": noise_var, "step_snr": step_snr,
+            "residual_rms": float(np.sqrt(np.mean(ey ** 2))),
             "dhat_rms": float(np.sqrt(np.mean(ed ** 2))),
             "cond_R": float(np.linalg.cond(R))}
 
@@ -389,9 +403,10 @@ def ift_step(theta, records: Mapping[str, Record], *, h: float, lam: float = 1.0
                           "halved the previous step")
         if accepted:
             # steps within the noise of the estimate: average them (stochastic approximation)
-            # (noise-free records never average: the plain Gauss-Newton fixed point is exact)
-            rel = np.max(np.abs(gn) / th)
-            if rel < 0.02 and diag["noise_var"] > 0.0:
+            # (noise-free records never average: the plain Gauss-Newton fixed point is exact;
+            # a step clearly above the noise is taken in full, which keeps a slow 1/m gain
+            # from stalling a deterministic approach)
+            if step_snr < SNR_AVERAGE:
                 converged += 1
                 gamma = 1.0 / (1 + converged)
                 reason = f"Gauss-Newton step, averaging gamma = 1/{1 + converged}"

@@ -29,11 +29,13 @@ the file is readable up to at most that long before (rig.reader.load reads such 
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import json
 import os
 import platform
+import select
 import subprocess
 import sys
 import time
@@ -135,11 +137,35 @@ class Recorder:
         # the spec goes in blocking mode; afterwards the pipe is non-blocking (never block)
         self._proc.stdin.write(json.dumps(spec).encode() + b"\n")
         self._proc.stdin.flush()
+        self._await_ready()
         self._fd = self._proc.stdin.fileno()
         fl = fcntl.fcntl(self._fd, fcntl.F_GETFL)
         fcntl.fcntl(self._fd, fcntl.F_SETFL, fl | os.O_NONBLOCK)
         self.push = self._ring.push  # the hot path: no extra Python frame per call
         return self
+
+    def _await_ready(self, timeout: float = 60.0) -> None:
+        """Wait until the recorder process has attached the ring and opened the file, so
+        that start() reports a failure at once and the ring outlives a crash of this process."""
+        proc = self._proc
+        deadline = time.monotonic() + timeout
+        line = b""
+        while not line.endswith(b"\n"):
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([proc.stdout], [], [], left)[0]:
+                proc.kill()
+                self._ring.close()
+                raise RigError(f"the recorder process did not start within {timeout:.0f} s")
+            chunk = os.read(proc.stdout.fileno(), 4096)
+            if not chunk:
+                break
+            line += chunk
+        msg = json.loads(line) if line.strip().startswith(b"{") else {}
+        if not msg.get("ready"):
+            proc.wait()
+            self._ring.close()
+            why = msg.get("error") or f"exit code {proc.returncode}"
+            raise RigError(f"the recorder process could not start writing {self.path}: {why}")
 
     def __enter__(self) -> Recorder:
         return self
@@ -224,10 +250,8 @@ class Recorder:
                 self._pending.clear()
             except OSError:  # the recorder process is gone: it cannot be told anything
                 pass
-            try:
+            with contextlib.suppress(OSError):
                 proc.stdin.close()
-            except OSError:
-                pass
             proc.stdin = None  # communicate() must not touch it again
             try:
                 out, _ = proc.communicate(timeout=timeout)

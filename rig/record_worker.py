@@ -158,6 +158,8 @@ def run(spec: dict, cmd_fd: int) -> dict:
 
     ring = RingReader(spec["shm"])
     out = McapOut(spec)
+    # attached and the file is open: the producer may now die without taking the ring along
+    _say({"ready": True, "pid": os.getpid()})
     live = None
     if spec.get("live"):
         from rig.live import LiveStream
@@ -232,10 +234,22 @@ def main() -> int:
             return 1
         line += chunk
     spec: dict[str, Any] = json.loads(line)
-    summary = run(spec, fd)
-    sys.stdout.write(json.dumps(summary) + "\n")
-    sys.stdout.flush()
+    try:
+        summary = run(spec, fd)
+    except Exception as e:
+        _say({"error": f"{type(e).__name__}: {e}"})
+        raise
+    _say(summary)
     return 0
+
+
+def _say(obj: dict) -> None:
+    """One JSON line to the parent (which may be gone: then nobody is listening)."""
+    try:
+        sys.stdout.write(json.dumps(obj) + "\n")
+        sys.stdout.flush()
+    except (BrokenPipeError, OSError):
+        pass
 
 
 if __name__ == "__main__":

@@ -15,6 +15,16 @@ def rerun_exe() -> str:
     return exe
 
 
+def rerun_binary() -> str:
+    """The real viewer binary (the `rerun` command is a Python wrapper: ending the wrapper
+    leaves the binary running, so processes a test must stop are started from this)."""
+    import rerun_cli
+
+    exe = Path(rerun_cli.__file__).parent / "rerun"
+    assert exe.is_file(), exe
+    return str(exe)
+
+
 def convert(mcap: Path, out: Path, *, recover: bool = False) -> Path:
     cmd = [rerun_exe(), "mcap", "convert", str(mcap), "--application-id", APP_ID, "-o", str(out)]
     if recover:

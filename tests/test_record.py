@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -138,7 +137,7 @@ def test_mcap_library_reads_back_every_value(recorded):
         topics = {c.topic: c.message_encoding for c in summary.channels.values()}
         schemas = {s.name for s in summary.schemas.values()}
         got, log_times, events, ift = [], [], [], []
-        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+        for _schema, channel, msg in reader.iter_messages(log_time_order=False):
             if channel.topic == "/rig/sample":
                 m = rig_pb2.Sample.FromString(msg.data)
                 got.append([getattr(m, n) for n in SAMPLE_FIELDS])
@@ -314,3 +313,11 @@ def test_sigkill_of_the_recorder_loses_at_most_one_second(tmp_path):
     from _rerun_files import convert, sample_rows_in_rrd
 
     assert sample_rows_in_rrd(convert(path, tmp_path / "rec.rrd", recover=True)) == n
+
+
+def test_start_reports_a_file_it_cannot_write(tmp_path):
+    from rig.errors import RigError
+
+    (tmp_path / "run.mcap").mkdir()  # the file name is taken by a directory
+    with pytest.raises(RigError, match="could not start writing .*run.mcap"):
+        Recorder.start(tmp_path, "run", cfg=Config())

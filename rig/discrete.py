@@ -184,3 +184,11 @@ class DelayBuffer:
         out = self.w0 * self.buf[(i - self.d) % n] + self.w1 * self.buf[(i - self.d - 1) % n]
         self.i = (i + 1) % n
         return out
+
+    def replace_last(self, x: float) -> float:
+        """Overwrite the value pushed by the last step() and return that step's output again
+        (changed only when d = 0). For inputs known only after the fact (applied values)."""
+        n = self.n
+        j = (self.i - 1) % n
+        self.buf[j] = x
+        return self.w0 * self.buf[(j - self.d) % n] + self.w1 * self.buf[(j - self.d - 1) % n]

@@ -8,14 +8,27 @@ limits for the shell.
     full loop:         r' = Gc c - Q y,   Gc = Gm (Pn^-1 + Q e^{-tau s})
 
 Discretisation: see rig.discrete (ZOH blocks, ZOH-exact fractional delay, biproper blocks as
-ratios of ZOH lags), so a matched FOPDT plant reproduces the continuous design.
+ratios of ZOH lags), so a matched FOPDT plant reproduces the continuous design: the
+set-point response is exactly ZOH(Gm) Dl c (the sampled e^{-tau s}/(Tm s + 1) up to the
+fractional-delay taps), the disturbance response is independent of Tm and follows paper
+eq. (27) up to the sampling of a continuous design, an error first order in h
+(tests/test_mude.py: below 1 % of k d for h <= tau/10 on lag-dominant loops and h <= tau/40
+on balanced ones; 3 % for Example 1 at h = tau/10).
 
 Anti-windup: the estimator's model branch is fed u_m = sat(u), the input the plant actually
-receives, not the unlimited u. With the plant input known exactly, dhat stays the estimate of
-the real disturbance while the actuator saturates, so nothing integrates against the limit
-(the only integrating path of the loop runs through that branch: 1/(1 - Gf Dl)). This is the
-classic "model fed with the saturated input" scheme of IMC/DOB structures; it adds no tuning
-knob and leaves the linear behaviour untouched when the limits are not hit.
+receives, not the unlimited u. The only integrating path of the loop runs through that
+branch (u = r' - dhat with dhat = Gf Pn^-1 y - Gf e^{-tau s} u_m gives the controller's
+integrator 1/(1 - Gf e^{-tau s})). Fed the unlimited u, the estimator reads the gap
+u - sat(u) as a disturbance and dhat keeps growing while the pump is at its limit: that is
+the windup the paper saw on the rig. Fed sat(u), dhat stays the estimate of the real
+disturbance, so nothing integrates against the limit and the controller leaves saturation
+as soon as its proportional demand r' - dhat falls back inside the range. This is the
+classic "model fed with the saturated input" scheme of IMC/Smith/DOB structures; it adds no
+tuning knob and leaves the linear behaviour untouched while the limits are not hit. When
+the plant gets something other than the clamped command (the board's own clamp, a safe
+stop, manual override), `applied()` feeds the read-back instead. tests/test_antiwindup.py:
+a 40 cm set-point step on the coupled-tanks model saturates the 5 V pump for ~100 s and
+overshoots by 0.001 % with anti-windup, 37 % without.
 """
 
 from __future__ import annotations
@@ -108,6 +121,20 @@ class IndependentMude:
         self.u_delayed = self._dl.step(self.u_sat)  # Dl u_sat at this sample
         return u
 
+    def applied(self, u_applied: float) -> None:
+        """The plant really received u_applied for the sample of the last step() (deviation).
+
+        Call between step() and the next step() when the actuator's read-back differs from
+        the command (the board's own clamp, a rate limit, a safe stop, manual override):
+        the model branch is then fed what the plant got, which keeps dhat honest and the
+        loop free of windup against limits the controller was not told about. Ignored with
+        antiwindup=False (that mode is the reference behaviour without anti-windup).
+        """
+        if not self.antiwindup:
+            return
+        self.u_sat = u_applied
+        self.u_delayed = self._dl.replace_last(u_applied)
+
 
 class FullMude:
     """Independent loop plus the two-degree-of-freedom outer part: step(y, c) -> u."""
@@ -132,6 +159,10 @@ class FullMude:
     def step(self, y: float, c: float) -> float:
         gc = self._gm_pn.step(c) + self.design.Q * self._gm.step(self._dl_c.step(c))
         return self.inner.step(y, gc - self.design.Q * y)
+
+    def applied(self, u_applied: float) -> None:
+        """See IndependentMude.applied (deviation units)."""
+        self.inner.applied(u_applied)
 
     # inspectable internals
     @property
@@ -179,6 +210,11 @@ class MudeController:
         ref = reference - (self.u0 if self.independent else self.y0)
         u = self.core.step(y - self.y0, ref) + self.u0
         return self.u_min if u < self.u_min else self.u_max if u > self.u_max else u
+
+    def applied(self, u_applied: float) -> None:
+        """The actuator's read-back for the last step() (absolute, V); see
+        IndependentMude.applied. Not needed when the limits given here are the only ones."""
+        self.core.applied(u_applied - self.u0)
 
     @property
     def r_prime(self) -> float:

@@ -91,3 +91,36 @@ def test_disturbance_beyond_pump_capacity(antiwindup):
         assert abs(y[-1] - Y0) < 1e-3 * sag
     else:
         assert overshoot > 0.2, overshoot
+
+
+@pytest.mark.parametrize("use_readback", [True, False])
+def test_limit_the_controller_was_not_told_about(use_readback):
+    """The board clamps the pump at 4 V while the controller believes 5 V is available.
+    Fed the read-back through applied(), the estimator still knows what the plant got.
+    Without it the windup is bounded (the controller's own 5 V clamp caps the gap the
+    estimator misreads as a disturbance at 1 V), so the overshoot is small but present:
+    measured 1.4 % against 0.0006 %."""
+    board_max = 4.0
+    step = 30.0
+    c1 = Y0 + step
+    ctl = MudeController(_design(), u0=U0, y0=Y0, u_min=0.0, u_max=U_MAX)
+    plant = ContinuousFopdt(K, T, TAU, H, v0=U0)
+    y = Y0
+    ctl.reset(y, U0, setpoint=Y0)
+    ys, applied = [], []
+    for i in range(int(900.0 / H)):
+        u = ctl.step(y, c1 if i * H >= 10.0 else Y0)
+        u_board = min(u, board_max)
+        if use_readback:
+            ctl.applied(u_board)
+        ys.append(y)
+        applied.append(u_board)
+        y = plant.advance(u_board)
+    ys = np.array(ys)
+    assert np.sum(np.array(applied) >= board_max) * H > 100.0  # long saturation at the board
+    overshoot = (ys.max() - c1) / step
+    if use_readback:
+        assert overshoot < 1e-3, overshoot
+        assert abs(ys[-1] - c1) < 1e-3 * step
+    else:
+        assert overshoot > 0.005, overshoot

@@ -15,7 +15,7 @@ import pytest
 from continuous_reference import ContinuousFopdt, eq27_disturbance_step, setpoint_step
 
 from rig import design as dz
-from rig.discrete import DelayLine, lag
+from rig.discrete import DelayBuffer, DelayLine, lag
 from rig.mude import FullMude, IndependentMude, MudeController, MudeDesign
 
 # (k, T, tau, h): the paper's models; tau/h is fractional in every case (10.001 is nearly
@@ -189,3 +189,20 @@ def test_fractional_delay_is_not_rounded():
     ref = setpoint_step(t, tau, 1.0)
     assert np.max(np.abs(_closed_loop(des, n, c=1.0) - ref)) < 0.01
     assert np.max(np.abs(_closed_loop(rounded, n, c=1.0, plant=(k, T, tau)) - ref)) > 0.01
+
+
+@pytest.mark.parametrize("tau", [0.04, 0.1, 0.37])
+def test_delay_buffer_replace_last_rewrites_history(tau):
+    """replace_last(x) makes the buffer behave as if x had been pushed in the first place."""
+    line = DelayLine.for_model(tau, 1.0, 0.1)
+    a, b = DelayBuffer(line), DelayBuffer(line)
+    xs = [0.3, -1.2, 2.0, 0.7, 5.0, -0.4, 1.1, 0.0, 3.3]
+    for i, x in enumerate(xs):
+        out_b = b.step(x)
+        out_a = a.step(x + 10.0)
+        if i % 2 == 0:
+            out_a = a.replace_last(x)
+            assert out_a == pytest.approx(out_b, abs=1e-12)
+        else:
+            a.replace_last(x)
+    assert a.step(0.0) == pytest.approx(b.step(0.0), abs=1e-12)

@@ -1,0 +1,121 @@
+"""`rig run` end to end, and the device watchdog when the host side is killed mid-run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.base import Status
+from rig import controller_file, reader
+from rig.cli import main
+from rig.mude import MudeDesign
+from sim.board import TankDAQBoard
+from sim.serial_device import SerialDevice
+from sim.tanks import CoupledTanks
+
+ROOT = Path(__file__).resolve().parents[1]
+TUNED = MudeDesign(k=21.4984, T=102.8139, tau=1.1001, beta=43.9854, Tm=1.1001, lam=1.0, h=0.1)
+
+
+def run_json(capsys, *argv) -> tuple[int, dict]:
+    rc = main(["run", *argv, "--json"])
+    out = capsys.readouterr().out
+    return rc, json.loads(out) if out.strip() else {}
+
+
+def test_run_with_a_controller_file_in_virtual_time(tmp_path, capsys):
+    path = controller_file.save(tmp_path / "controller.toml",
+                                controller_file.ControllerFile(TUNED, 1.75, 14.0,
+                                                               {"source": "test"}))
+    assert controller_file.load(path).design == TUNED
+    rc, out = run_json(capsys, "--controller", str(path), "--setpoint-profile",
+                       "0:14,100:17,300:14", "--disturbance-profile", "0:0,200:1.5",
+                       "--duration", "400", "--set", "plant.initial_level_cm=[0,14,0,0]",
+                       "--logs", str(tmp_path / "logs"))
+    assert rc == 0 and out["completed"] and out["virtual_time"]
+    assert out["n_periods"] == 4000 and out["controller"]["beta"] == TUNED.beta
+    kinds = [(w["start_s"], w["end_s"], w["kind"]) for w in out["iae"]]
+    assert kinds == [(0, 100, "start"), (100, 200, "setpoint"), (200, 300, "load"),
+                     (300, 400, "setpoint")]
+    # the recording holds every period, and the IAE can be recomputed from it
+    run = reader.load(out["recording"])
+    s = run.samples
+    assert len(s) == 4000
+    m = (s["t_s"] >= 100) & (s["t_s"] < 200)
+    iae = np.abs(s["setpoint_cm"][m] - s["level2_cm"][m]).sum() * 0.1
+    assert iae == pytest.approx(out["iae"][1]["iae"], rel=1e-9)
+    assert 0 < out["iae"][2]["iae"] < 50  # the load step is rejected
+    assert abs(s["level2_cm"][-100:].mean() - 14.0) < 0.3
+    assert (Path(out["session"]) / "result.json").is_file()
+
+
+def test_run_with_a_model_designs_mude(tmp_path, capsys):
+    pytest.importorskip("rig.design")
+    rc, out = run_json(capsys, "--design", "21.4984,102.8139,1.1", "--duration", "30",
+                       "--logs", str(tmp_path))
+    assert rc == 0 and out["completed"]
+    assert out["controller"]["Tm"] == pytest.approx(1.1) and out["controller"]["beta"] > 10
+    assert out["setpoint_profile"] == "0:14"  # y0 of [operating_point]
+
+
+def test_run_errors_are_one_line_exit_2(tmp_path, capsys):
+    assert main(["run", "--logs", str(tmp_path)]) == 2
+    assert "--controller FILE" in capsys.readouterr().err
+    bad = tmp_path / "c.toml"
+    bad.write_text("[mude]\nk = 1\n")
+    assert main(["run", "--controller", str(bad), "--logs", str(tmp_path)]) == 2
+    assert "lacks" in capsys.readouterr().err
+    path = controller_file.save(tmp_path / "c2.toml",
+                                controller_file.ControllerFile(TUNED, 1.75, 14.0))
+    assert main(["run", "--controller", str(path), "--set", "loop.period_s=0.05",
+                 "--logs", str(tmp_path)]) == 2
+    assert "designed for h = 0.1" in capsys.readouterr().err
+    assert main(["run", "--controller", str(path), "--setpoint-profile", "0:x",
+                 "--logs", str(tmp_path)]) == 2
+    assert not list(tmp_path.glob("*_run"))  # nothing half-written
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_killed_host_the_device_watchdog_zeroes_the_pumps(tmp_path):
+    board = TankDAQBoard(CoupledTanks.at_steady_state((0.0, 1.75)))  # free-running
+    with SerialDevice(board, tmp_path) as dev:
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "rig.cli", "run", "--backend", "serial", "--port", dev.port,
+             "--design", "21.4984,102.8139,1.1", "--setpoint-profile", "0:14,1:16",
+             "--duration", "60", "--logs", str(tmp_path / "logs"),
+             "--set", "daq.serial.watchdog_ms=300"],
+            cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            t_end = time.monotonic() + 30
+            while time.monotonic() < t_end and not (board.exchanges > 30
+                                                    and board.applied[1] > 0):
+                assert proc.poll() is None, proc.stderr.read().decode()
+                time.sleep(0.05)
+            assert board.applied[1] > 0 and board.watchdog_ms == 300  # running closed-loop
+            assert not board.latched
+            proc.send_signal(signal.SIGKILL)
+            t_kill = time.monotonic()
+            proc.wait(10)
+            n_at_kill = board.exchanges
+            while time.monotonic() - t_kill < 3 and not board.latched & Status.WDT_TRIPPED:
+                time.sleep(0.01)
+            t_trip = time.monotonic() - t_kill
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        assert board.latched & Status.WDT_TRIPPED
+        assert board.applied == [0, 0] and board.pumps_applied_v() == (0.0, 0.0)
+        assert board.exchanges == n_at_kill  # nobody talked to it after the kill
+        # 300 ms timeout, checked every 10 ms by the device's poll thread (+ a loaded host)
+        assert 0.2 < t_trip < 1.0

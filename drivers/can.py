@@ -150,18 +150,19 @@ class CanDAQ(DAQ):
         self._bus = self._open_bus()
         try:
             self._connect()
+            first = self._first_exchange()
+            if self.auto_clear != "never" and self._clearable(first.status):
+                self._event("auto_clear", f"clearing {Status.names(first.status)} found at open")
+                self.clear_faults()
         except BaseException:
             self._shutdown_bus()
+            self._link = "closed"
             raise
         self._is_open = True
         if self.period_s < self.min_attempt_s * 2:
             self._event("period_short", f"period {self.period_s * 1e3:.2f} ms leaves no room "
                         f"for a retry at {self.bitrate} bit/s (3 frames take "
                         f"{self.min_attempt_s * 1e3:.2f} ms)")
-        first = self._transact(0, 0, 0)  # proves the PUMP_CMD path, learns the status
-        if self.auto_clear != "never" and self._clearable(first.status):
-            self._event("auto_clear", f"clearing {Status.names(first.status)} found at open")
-            self.clear_faults()
         self._info = DeviceInfo(
             backend="can", proto=1,
             extra={"node": self.node, "interface": self.interface, "channel": self.channel,
@@ -170,6 +171,17 @@ class CanDAQ(DAQ):
                    "status_at_open": Status.names(first.status),
                    "exchange_timeout_s": self.exchange_timeout_s})
         return self._info
+
+    def _first_exchange(self) -> RawReading:
+        """Outputs 0: proves the PUMP_CMD path (node id, operational) and learns the status.
+        A lossy link gets three tries before open gives up."""
+        for i in range(3):
+            try:
+                return self._transact(0, 0, 0)
+            except (DeviceSilent, ProtocolError):
+                if i == 2:
+                    raise
+        raise AssertionError("unreachable")
 
     def _connect(self) -> None:
         """Wait for a heartbeat, NMT-start the node, wait until it says operational."""

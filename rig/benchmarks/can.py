@@ -21,6 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="how long each transport runs (default 3)")
     p.add_argument("--transports", default="virtual,slcan",
                    help="comma-separated subset of virtual,slcan (default both)")
+    p.add_argument("--faults", type=float, default=0.0, metavar="P",
+                   help="also run each transport with this probability of corrupted answers "
+                   "and of dropped commands (e.g. 0.01) and report the counts")
     p.add_argument("--codec-n", type=int, default=20000,
                    help="frames per codec timing (default 20000, 0 to skip)")
 
@@ -59,11 +62,12 @@ def _codec_figures(n: int) -> dict:
                                      "cantools": sum(slow.values())}}
 
 
-def _run_transport(name: str, seconds: float) -> dict:
+def _run_transport(name: str, seconds: float, faults: float = 0.0) -> dict:
     import itertools
     import statistics
     import time
 
+    from drivers.base import DAQError
     from drivers.can import CanDAQ
     from sim.board import TankDAQBoard
     from sim.can_node import CanNode
@@ -82,26 +86,48 @@ def _run_transport(name: str, seconds: float) -> dict:
         else:
             daq = CanDAQ(channel=channel, period_s=0.05)
         with daq:
-            rtts = []
+            board.faults.corrupt_prob = board.faults.drop_prob = faults
+            rtts, failed, longest = [], 0, 0.0
             ao = (1200, 600)
             t0 = time.perf_counter()
             t_end = t0 + seconds
             for i in itertools.count():
-                rtts.append(daq.exchange(ao).rtt_s)
+                t = time.perf_counter()
+                try:
+                    rtts.append(daq.exchange(ao).rtt_s)
+                except DAQError:
+                    failed += 1
+                longest = max(longest, time.perf_counter() - t)
                 if i % 64 == 0 and time.perf_counter() > t_end:
                     break
             elapsed = time.perf_counter() - t0
+            board.faults.corrupt_prob = board.faults.drop_prob = 0.0
             stats = daq.stats.as_dict()
+            timeout_s = daq.exchange_timeout_s
     finally:
         if adapter is not None:
             adapter.stop()
         node.stop()
     rtts.sort()
     n = len(rtts)
-    return {"exchanges": n, "seconds": elapsed, "exchanges_per_s": n / elapsed,
+    injected = {k: node.injected[k] for k in ("dropped", "corrupt_status", "corrupt_levels")}
+    return {"exchanges": n + failed, "failed": failed, "seconds": elapsed,
+            "exchanges_per_s": (n + failed) / elapsed, "fault_prob": faults,
+            "longest_exchange_s": longest, "exchange_timeout_s": timeout_s,
+            "injected": injected, "stats": stats,
             "rtt_us": {"p50": statistics.median(rtts) * 1e6, "p99": rtts[int(0.99 * (n - 1))] * 1e6,
                        "max": rtts[-1] * 1e6},
             "timeouts": stats["timeouts"], "crc_errors": stats["crc_errors"]}
+
+
+def _fault_line(t: str, r: dict) -> str:
+    s, inj = r["stats"], r["injected"]
+    return (f"  {t:8s} {r['exchanges']} exchanges, faults {r['fault_prob']:g} each: injected "
+            f"{inj['dropped']} dropped / {inj['corrupt_status']} corrupt STATUS / "
+            f"{inj['corrupt_levels']} corrupt LEVELS; counted {s['timeouts']} timeouts / "
+            f"{s['crc_errors']} crc / {s['unpaired']} unpaired; {s['retries']} retries, "
+            f"{r['failed']} failed; longest {r['longest_exchange_s'] * 1e3:.1f} ms "
+            f"(timeout {r['exchange_timeout_s'] * 1e3:.0f} ms)")
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
@@ -121,6 +147,12 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         lines.append(f"  {t:8s} {r['exchanges_per_s']:8.0f} exchanges/s   rtt p50 "
                      f"{q['p50']:6.0f} us  p99 {q['p99']:6.0f} us  "
                      f"max {q['max'] / 1e3:6.2f} ms   timeouts {r['timeouts']}")
+    if args.faults > 0:
+        result["with_faults"] = {}
+        for t in transports:
+            r = _run_transport(t, args.seconds, args.faults)
+            result["with_faults"][t] = r
+            lines.append(_fault_line(t, r))
     if args.codec_n > 0:
         c = _codec_figures(args.codec_n)
         result["codec"] = c

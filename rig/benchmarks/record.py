@@ -15,7 +15,9 @@ Three figures:
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import struct
 import tempfile
 import time
 from pathlib import Path
@@ -75,23 +77,34 @@ def bench_push(cfg, n: int = 100_000) -> dict:
             each.append(clock() - a)
         rec.close()
         dropped = rec.dropped()
-    # in isolation (no consumer running, ring large enough): the ring's push against the
-    # alternative of assigning the row through a numpy view of the same slots
+    # in isolation (no consumer, ring large enough), best of 5 interleaved repetitions: the
+    # whole push, and its slot copy by struct.pack_into against a numpy view of the same slots
     ring = SampleRing(N_FIELDS, 1 << 17)
-    t = time.perf_counter_ns()
-    for i in range(n):
-        ring.push(rows[i % 1000])
-    alone_us = (time.perf_counter_ns() - t) / n / 1000.0
     view = np.ndarray((ring.capacity, N_FIELDS), dtype="<f8", buffer=ring._buf, offset=HEADER)
-    mask = ring.capacity - 1
-    t = time.perf_counter_ns()
-    for i in range(n):
-        view[i & mask] = rows[i % 1000]
-    numpy_us = (time.perf_counter_ns() - t) / n / 1000.0
+    pack = struct.Struct("<" + "d" * N_FIELDS).pack_into
+    buf, mask, size = ring._buf, ring.capacity - 1, 8 * N_FIELDS
+    best = {"push": math.inf, "pack_into": math.inf, "numpy": math.inf}
+    m = 50_000
+    for _ in range(5):
+        ring._w = ring._r_seen = 0  # nobody consumes: start from an empty ring each time
+        t = time.perf_counter_ns()
+        for i in range(m):
+            ring.push(rows[i % 1000])
+        best["push"] = min(best["push"], (time.perf_counter_ns() - t) / m / 1000.0)
+        t = time.perf_counter_ns()
+        for i in range(m):
+            pack(buf, HEADER + (i & mask) * size, *rows[i % 1000])
+        best["pack_into"] = min(best["pack_into"], (time.perf_counter_ns() - t) / m / 1000.0)
+        t = time.perf_counter_ns()
+        for i in range(m):
+            view[i & mask] = rows[i % 1000]
+        best["numpy"] = min(best["numpy"], (time.perf_counter_ns() - t) / m / 1000.0)
     del view
     ring.close()
     return {"push_mean_us": mean_us, **{f"push_{k}": v for k, v in _percentiles(each).items()},
-            "alone_struct_mean_us": alone_us, "alone_numpy_view_mean_us": numpy_us, "pushes": n + 20_000, "dropped": dropped}
+            "alone_push_us": best["push"], "alone_slot_pack_into_us": best["pack_into"],
+            "alone_slot_numpy_view_us": best["numpy"],
+            "pushes": n + 20_000, "dropped": dropped}
 
 
 def bench_throughput(cfg, rows: int) -> dict:
@@ -197,8 +210,9 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         f"  control side: push {push['push_mean_us']:.2f} us mean "
         f"(p50 {push['push_p50_us']:.2f}, p99 {push['push_p99_us']:.2f}, "
         f"p99.9 {push['push_p99_9_us']:.2f}, max {push['push_max_us']:.1f} us, timer included); "
-        f"in isolation: struct.pack_into {push['alone_struct_mean_us']:.2f} us, "
-        f"numpy-view alternative {push['alone_numpy_view_mean_us']:.2f} us",
+        f"alone: push {push['alone_push_us']:.2f} us, of which slot copy by "
+        f"struct.pack_into {push['alone_slot_pack_into_us']:.2f} us "
+        f"(numpy-view alternative {push['alone_slot_numpy_view_us']:.2f} us)",
         f"  recorder process: {thr['samples_per_s']:,.0f} samples/s sustained "
         f"({thr['rows']} rows, {thr['samples_in_file']} in the file, "
         f"{thr['dropped']} dropped)",

@@ -88,6 +88,7 @@ class SerialDAQ(DAQ):
         self.exchange_timeout_s = 0.0
         self._wire_s = 0.0
         self._status: int | None = None
+        self.last_answer: sc.ExchangeAnswer | None = None  # raw answer of the last reading
         # device clock unwrapping
         self._t_last_us: int | None = None
         self._t_device_s = 0.0
@@ -354,6 +355,7 @@ class SerialDAQ(DAQ):
         if problem:
             raise self._bad_answer(f"EXCHANGE answer violates the spec: {problem}")
         self._note_status(a.status)
+        self.last_answer = a
         return RawReading(self._unwrap(a.t_us, t0), a.ai, a.status, a.ao_applied, rtt)
 
     def _implausible(self, a: sc.ExchangeAnswer, ao: tuple[int, ...]) -> str:
@@ -465,7 +467,11 @@ class SerialDAQ(DAQ):
         answer = None
         for f in frames:
             self.stats.frames_rx += 1
-            if f.seq != seq or answer is not None:
+            # A NACK 1 answers a request whose bytes were corrupted on the way, so the SEQ it
+            # echoes may be corrupted too; the device answers in order and only this request
+            # is outstanding (leftovers were flushed before sending it): it is ours.
+            nack1 = f.type == sc.NACK and f.payload == b"\x01" and seq >= 0
+            if (f.seq != seq and not nack1) or answer is not None:
                 self.stats.seq_mismatches += 1
                 self._event("seq_mismatch", f"dropped a stale {sc.type_name(f.type)} with SEQ "
                             f"{f.seq} while waiting for {name} SEQ {seq & 0xFF}")

@@ -1,0 +1,421 @@
+"""SerialDAQ against the simulated TankDAQ-S on a real pty (the board logic is the real one)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import threading
+import time
+
+import pytest
+
+from drivers import serial_codec as sc
+from drivers.base import (
+    DAQError,
+    DeviceFault,
+    DeviceNack,
+    DeviceSilent,
+    LinkLost,
+    PortAbsent,
+    ProtocolError,
+    Status,
+    daq_from_config,
+)
+from drivers.serial import SerialDAQ, wire_time_s
+from rig import config as configmod
+from sim.board import BoardIdentity, TankDAQBoard
+from sim.serial_device import SerialDevice
+from sim.tanks import CoupledTanks
+
+# What the OS may add after a deadline before a blocked thread runs again (VM stalls of up
+# to 1.6 ms are measured on this kind of machine: shared/MEASURED.md).
+SCHED_ALLOWANCE_S = 0.003
+
+
+def plant():
+    return CoupledTanks.at_steady_state((0.0, 1.75))
+
+
+@contextlib.contextmanager
+def fifo(priority: int):
+    """Run the calling thread SCHED_FIFO when allowed, as the rig's loop does."""
+    try:
+        old = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, old[0], old[1])
+
+
+@pytest.fixture
+def board():
+    return TankDAQBoard(plant(), lockstep_period_s=0.01)
+
+
+@pytest.fixture
+def dev(board, tmp_path):
+    with SerialDevice(board, link_dir=tmp_path, record=True) as d:
+        yield d
+
+
+@pytest.fixture
+def daq(dev):
+    # A generous latency allowance: these tests check behaviour, not timing, on a shared host.
+    d = SerialDAQ(port=dev.port, period_s=0.1, watchdog_ms=250, latency_s=0.02)
+    d.open()
+    yield d
+    d.close()
+
+
+def by_t(record) -> dict:
+    return {r[0]: r for r in record}
+
+
+# ---------------------------------------------------------------------------------------------
+# Normal traffic
+
+
+def test_open_describes_the_device_and_sets_the_watchdog(daq, board):
+    info = daq.describe()
+    assert info.backend == "serial" and info.proto == 1
+    assert info.device_id == board.identity.device_id and (info.n_ai, info.n_ao) == (4, 2)
+    assert board.watchdog_ms == 250
+    wire = wire_time_s((7 + 4) + (7 + 17), 115200)  # request + answer bytes at 115200 baud
+    assert info.extra["request_timeout_ms"] == round((wire + 0.02) * 1e3, 3)
+    d = SerialDAQ(port=daq.port, period_s=0.01)
+    with d:  # capped at half the period so that one retry fits
+        assert d.request_timeout_s == 0.005 and d.exchange_timeout_s == 0.01
+
+
+def test_readings_are_exactly_what_the_board_sent(daq, dev, board):
+    t_prev = None
+    for i in range(300):
+        ao = (i * 13 % 4096, 4095 - i * 7 % 4096)
+        r = daq.exchange(ao)
+        t_us, ai, status, applied = dev.record[-1]
+        assert (r.ai, r.status, r.ao_applied) == (ai, status, applied) and applied == ao
+        if t_prev is not None:
+            # lock-step device clock (the board truncates its float clock to whole us)
+            assert r.t_device_s - t_prev == pytest.approx(0.01, abs=1.5e-6)
+        t_prev = r.t_device_s
+        assert r.rtt_s > 0
+    s = daq.stats
+    assert (s.crc_errors, s.timeouts, s.retries, s.garbage_bytes, s.nacks) == (0, 0, 0, 0, 0)
+    assert s.frames_rx == s.frames_tx == s.requests
+
+
+def test_from_config_and_the_timeout_derivation(dev):
+    cfg = configmod.from_dict({"daq": {"backend": "serial", "serial": {
+        "port": dev.port, "baud": 921600, "watchdog_ms": 300, "latency_ms": 1.0}},
+        "loop": {"period_s": 0.1}})
+    d = daq_from_config(cfg)
+    assert isinstance(d, SerialDAQ)
+    with d:
+        wire = wire_time_s((7 + 4) + (7 + 17), 921600)
+        assert d.request_timeout_s == pytest.approx(wire + 0.001)
+        assert d.exchange_timeout_s == pytest.approx(2 * (wire + 0.001))
+        assert d.describe().extra["watchdog_ms"] == 300
+    # a period whose half is shorter than the wire time at this baud is refused on open
+    d = SerialDAQ(port=dev.port, baud=115200, period_s=0.005)
+    with pytest.raises(DAQError, match="raise daq.serial.baud or loop.period_s"):
+        d.open()
+
+
+def test_close_zeroes_the_outputs_and_safe_stop_latches_estop(daq, board):
+    daq.exchange((700, 1400))
+    assert board.applied == [700, 1400]
+    daq.safe_stop()
+    assert board.ao == [0, 0] and board.latched & Status.ESTOP
+    daq.clear_faults()
+    daq.exchange((700, 1400))
+    daq.close()
+    assert board.ao == [0, 0] and board.applied == [0, 0]
+    daq.close()  # idempotent
+
+
+def test_open_clears_latched_faults(board, dev):
+    board.estop()
+    d = SerialDAQ(port=dev.port, period_s=0.01)
+    with d:
+        assert board.latched == 0
+        assert [e.kind for e in d.poll_events()] == ["faults_cleared"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Errors with clear messages
+
+
+def test_port_absent(tmp_path):
+    with pytest.raises(PortAbsent, match="cannot open"):
+        SerialDAQ(port=str(tmp_path / "nothing-here")).open()
+    with pytest.raises(PortAbsent, match="--port"):
+        SerialDAQ(port="").open()
+
+
+def test_device_silent():
+    master, slave = os.openpty()  # a port with nothing behind it
+    try:
+        d = SerialDAQ(port=os.ttyname(slave), control_timeout_s=0.05)
+        t0 = time.monotonic()
+        with pytest.raises(DeviceSilent, match="no answer to HELLO"):
+            d.open()
+        assert time.monotonic() - t0 < 3 * 0.05 + 0.1
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_wrong_protocol_version_is_refused():
+    """A board built by someone else that answers HELLO with protocol 2."""
+    master, slave = os.openpty()
+    stop = threading.Event()
+
+    def board_v2():
+        dec = sc.FrameDecoder()
+        while not stop.is_set():
+            if not select.select([master], [], [], 0.02)[0]:
+                continue
+            try:
+                data = os.read(master, 256)
+            except OSError:
+                return
+            for f in dec.feed(data):
+                hello = sc.Hello(2, 1, 5, 4, 2, 12, 12, 1000)
+                os.write(master, sc.encode_frame(f.type | 0x80, f.seq, sc.pack_hello(hello)))
+
+    t = threading.Thread(target=board_v2, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(ProtocolError, match="protocol 2"):
+            SerialDAQ(port=os.ttyname(slave)).open()
+    finally:
+        stop.set()
+        t.join(1)
+        os.close(slave)
+        os.close(master)
+
+
+def test_nack_codes_2_3_4(daq, board):
+    with pytest.raises(DeviceNack, match="NACK 2 \\(bad length\\)") as e:
+        daq.request(sc.SET_WATCHDOG, b"\x01")
+    assert e.value.code == 2
+    with pytest.raises(DeviceNack, match="NACK 3 \\(unknown type\\)") as e:
+        daq.request(0x42)
+    assert e.value.code == 3
+    daq.exchange((10, 20))
+    with pytest.raises(DeviceNack, match="NACK 4 \\(value out of range\\)") as e:
+        daq.exchange((4096, 0))
+    assert e.value.code == 4 and board.ao == [10, 20]
+    assert daq.stats.nacks == 3 and daq.stats.retries == 0  # not curable: no retry
+    assert [ev.data["code"] for ev in daq.poll_events() if ev.kind == "nack"] == [2, 3, 4]
+
+
+def test_nack_1_is_retried(daq, dev):
+    """A request corrupted on its way to the device is answered NACK 1: retried at once."""
+    dev.request_error_rate = 0.01
+    failed = 0
+    for _ in range(400):
+        try:
+            daq.exchange((1, 2))
+        except (DeviceSilent, DeviceNack):
+            failed += 1
+    dev.request_error_rate = 0.0
+    assert dev.stats.nacks.get(1, 0) > 0
+    assert daq.stats.nacks == dev.stats.nacks[1]  # each NACK 1 seen by the driver
+    # each corrupted request cost one failed attempt, retried within the same exchange
+    assert daq.stats.retries + failed == dev.stats.requests_corrupted
+    assert failed < daq.stats.retries
+    assert any(e.kind == "nack" and e.data["code"] == 1 for e in daq.poll_events())
+
+
+def test_nack_5_outputs_locked(board, tmp_path):
+    with SerialDevice(board, link_dir=tmp_path, nack_locked_outputs=True) as dev, \
+            SerialDAQ(port=dev.port, period_s=0.01) as daq:
+        daq.estop()
+        with pytest.raises(DeviceFault, match="NACK 5 \\(outputs locked\\)"):
+            daq.exchange((0, 800))
+        assert daq.exchange((0, 0)).status & Status.ESTOP
+        daq.clear_faults()
+        assert daq.exchange((0, 800)).ao_applied == (0, 800)
+
+
+# ---------------------------------------------------------------------------------------------
+# Status flags and the watchdog
+
+
+def test_every_status_flag_reaches_the_caller_and_is_an_event(daq, board):
+    assert daq.exchange((300, 600)).status == 0
+    board.faults.float_switch = True
+    r = daq.exchange((300, 600))
+    assert r.status == Status.HIGH_LEVEL | Status.OUTPUT_CLAMPED and r.ao_applied == (0, 0)
+    board.faults.float_switch = False
+    board.faults.open_wire = {3}
+    r = daq.exchange((300, 600))
+    assert r.status == Status.ADC_FAULT and r.ai[3] == 0
+    board.faults.open_wire = set()
+    assert daq.estop() & Status.ESTOP
+    r = daq.exchange((300, 600))
+    assert r.status == Status.ESTOP | Status.OUTPUT_CLAMPED and r.ao_applied == (0, 0)
+    assert daq.clear_faults() == 0
+    assert daq.exchange((300, 600)).status == 0
+    msgs = [e.message for e in daq.poll_events() if e.kind == "status"]
+    for flag in ("+HIGH_LEVEL", "+OUTPUT_CLAMPED", "-HIGH_LEVEL", "+ADC_FAULT", "-ADC_FAULT",
+                 "+ESTOP", "-ESTOP"):
+        assert any(flag in m for m in msgs), flag
+
+
+def test_watchdog_trips_when_the_host_stalls(daq, board):
+    daq.set_watchdog(100)
+    daq.exchange((500, 900))
+    time.sleep(0.2)  # the host stalls
+    assert board.applied == [0, 0] and board.latched & Status.WDT_TRIPPED
+    r = daq.exchange((500, 900))
+    assert r.status & Status.WDT_TRIPPED and r.ao_applied == (0, 0)
+    assert daq.read_status().wdt_trips == 1
+    assert "watchdog_tripped" in [e.kind for e in daq.poll_events()]
+    daq.clear_faults()
+    assert daq.exchange((500, 900)).ao_applied == (500, 900)
+
+
+# ---------------------------------------------------------------------------------------------
+# The Done-when properties
+
+
+def test_corrupted_bytes_and_dropped_answers_never_reach_the_caller(board, tmp_path):
+    """1 % of bytes corrupted both ways, 1 % of answers dropped: every reading returned is
+    exactly one the board produced, every fault is counted, no exchange overruns."""
+    board.faults.drop_prob = 0.01
+    # Timeouts of 13 ms (10 ms latency allowance) and real-time priorities so that a busy
+    # shared host adds no failures of its own: then each failure is one the device injected.
+    with SerialDevice(board, link_dir=tmp_path, record=True, seed=11, byte_error_rate=0.01,
+                      request_error_rate=0.01, priority=50) as dev, \
+            SerialDAQ(port=dev.port, period_s=0.1, latency_s=0.01) as daq, fifo(40):
+        n, ok, failed_calls, worst = 2000, 0, 0, 0.0
+        readings = []
+        for i in range(n):
+            ao = (i * 37 % 300, 500 + i * 101 % 200)  # varied, about the operating point
+            t0 = time.monotonic()
+            try:
+                r = daq.exchange(ao)
+                readings.append((r, ao, daq.last_answer.t_us))
+                ok += 1
+            except (DeviceSilent, ProtocolError) as e:
+                assert not isinstance(e, DeviceNack) or e.code == 1
+                failed_calls += 1
+            worst = max(worst, time.monotonic() - t0)
+        record = by_t(dev.record)
+        # every reading is one the board produced (keyed by its unique lock-step device time),
+        # with the outputs that were asked
+        for r, ao, t_us in readings:
+            assert record[t_us] == (t_us, r.ai, r.status, r.ao_applied)
+            assert r.ao_applied == ao
+        s = daq.stats
+        failed_attempts = s.retries + failed_calls
+        # every fault injected cost exactly one failed attempt, and each was counted
+        assert dev.stats.spoiled > 50
+        assert failed_attempts == dev.stats.spoiled
+        assert s.timeouts + s.crc_errors + s.nacks + s.protocol_errors >= failed_attempts
+        assert s.timeouts >= dev.stats.answers_dropped
+        assert s.crc_errors > 0 and s.nacks > 0 and s.garbage_bytes > 0
+        assert worst <= daq.exchange_timeout_s + SCHED_ALLOWANCE_S
+        # about 30 % of attempts are spoiled at these rates; the one retry rescues most of them
+        assert ok + failed_calls == n and failed_calls < s.retries / 2
+        kinds = {e.kind for e in daq.poll_events()}
+        assert {"timeout", "crc_error", "retry", "nack"} <= kinds
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_unplug_for_2s_watchdog_zeroes_pumps_and_driver_reconnects(tmp_path):
+    board = TankDAQBoard(plant())  # free-running, wall clock
+    with SerialDevice(board, link_dir=tmp_path, priority=50) as dev, \
+            SerialDAQ(port=dev.port, period_s=0.02, watchdog_ms=200) as daq:
+        for _ in range(10):
+            daq.exchange((800, 1600))
+            time.sleep(0.02)
+        assert board.applied == [800, 1600]
+        dev.unplug()
+        t_unplug = time.monotonic()
+        t0 = time.monotonic()
+        with pytest.raises(LinkLost, match="lost"):
+            daq.exchange((800, 1600))
+        assert time.monotonic() - t0 < daq.request_timeout_s  # reported at once, no timeout
+        assert [e.kind for e in daq.poll_events()] == ["link_lost"]
+        worst, zeroed_at = 0.0, None
+        while time.monotonic() - t_unplug < 2.0:
+            t0 = time.monotonic()
+            with pytest.raises(LinkLost):
+                daq.exchange((800, 1600))
+            worst = max(worst, time.monotonic() - t0)
+            if zeroed_at is None and board.applied == [0, 0]:
+                zeroed_at = time.monotonic() - t_unplug
+            time.sleep(0.02)
+        # the device's own watchdog stopped the pumps while the host could not reach it
+        assert zeroed_at is not None and 0.15 < zeroed_at < 0.2 + 0.1
+        assert board.latched & Status.WDT_TRIPPED
+        assert worst < daq.request_timeout_s + SCHED_ALLOWANCE_S
+        dev.replug()
+        t_replug = time.monotonic()
+        while True:
+            try:
+                r = daq.exchange((800, 1600))
+                break
+            except LinkLost:
+                assert time.monotonic() - t_replug < 1.0, "did not reconnect"
+                time.sleep(0.02)
+        # back: same device, watchdog re-armed, the watchdog latch cleared, outputs applied
+        assert r.ao_applied == (800, 1600) and r.status == 0
+        assert daq.stats.reconnects == 1 and board.watchdog_ms == 200
+        kinds = [e.kind for e in daq.poll_events()]
+        assert "faults_cleared" in kinds and "reconnected" in kinds
+
+
+def test_a_different_device_after_replug_is_refused_and_estopped(board, tmp_path):
+    with SerialDevice(board, link_dir=tmp_path) as dev:
+        daq = SerialDAQ(port=dev.port, period_s=0.01)
+        daq.open()
+        daq.exchange((100, 100))
+        dev.unplug()
+        with pytest.raises(LinkLost):
+            daq.exchange((100, 100))
+        other = TankDAQBoard(plant(), lockstep_period_s=0.01,
+                             identity=BoardIdentity(device_id=0x12345678))
+        with SerialDevice(other, link_dir=tmp_path, name=dev.name):
+            time.sleep(0.06)  # first back-off
+            with pytest.raises(ProtocolError, match="different device"):
+                daq.exchange((100, 100))
+            assert other.latched & Status.ESTOP
+        daq.close()
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_100hz_for_60s_no_crc_error_no_timeout(tmp_path):
+    board = TankDAQBoard(plant())  # free-running: the plant follows the wall clock
+    period, n = 0.01, 6000
+    with SerialDevice(board, link_dir=tmp_path, record=True, priority=70) as dev, \
+            SerialDAQ(port=dev.port, period_s=period, watchdog_ms=100) as daq, fifo(60):
+        t_start = time.monotonic()
+        rtts, t_dev = [], []
+        for i in range(n):
+            deadline = t_start + (i + 1) * period
+            r = daq.exchange((1000, 1900))
+            rtts.append(r.rtt_s)
+            t_dev.append(r.t_device_s)
+            time.sleep(max(0.0, deadline - time.monotonic()))
+        elapsed = time.monotonic() - t_start
+        s = daq.stats
+        assert 59.9 < elapsed < 61.0  # wall-clock 100 Hz, not lock-step
+        assert (s.crc_errors, s.timeouts, s.retries, s.garbage_bytes) == (0, 0, 0, 0)
+        assert s.seq_mismatches == 0 and s.protocol_errors == 0
+        assert board.wdt_trips == 0
+        # the device clock advanced with the wall clock, about one period per exchange
+        assert t_dev[-1] - t_dev[0] == pytest.approx(elapsed - period, abs=0.1)
+        rtts.sort()
+        print(f"100 Hz x 60 s: rtt p50 {rtts[n // 2] * 1e3:.3f} ms, "
+              f"p99 {rtts[int(n * 0.99)] * 1e3:.3f} ms, max {rtts[-1] * 1e3:.3f} ms")

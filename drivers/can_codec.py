@@ -1,11 +1,13 @@
 """TankDAQ-C wire codec: crc8 and the five frames, defined by drivers/tankdaq.dbc. Pure.
 
 The DBC (loaded with cantools) is the one definition of the frames. cantools' own
-`Message.encode` / `decode` cost tens of microseconds per frame (`rig bench can --codec`
-measures it), too much for a 1 kHz loop that codes three frames per period on each side, so
-this module compiles each DBC message once into a `struct.Struct` layout (byte-aligned
-little-endian signals become struct fields, 1-bit signals are masks inside their byte) and
-codes with that. The test suite checks the compiled layouts against cantools frame by frame.
+`Message.encode` / `decode` are slow for a 1 kHz loop that codes three frames per period on
+each side: measured with `rig bench can` (cantools 45.1, Python 3.11, this 2-core VM, noisy),
+encoding PUMP_CMD with its crc8 took 10-25 us, decoding STATUS 5-7 us and LEVELS 2.5-3 us,
+about 20-35 us of host time per exchange. So this module compiles each DBC message once into
+a `struct.Struct` layout (byte-aligned little-endian signals become struct fields, 1-bit
+signals are masks inside their byte) and codes with that: 0.4-2.5 us per frame, 2.5-4.6 us
+per exchange. tests/test_can_codec.py checks the compiled layouts against cantools.
 
 Node ids: the DBC describes node 1; a node with id N uses id + (N - 1) for every frame
 except NMT (see the comment at the top of the DBC). `FrameIds(node)` gives them.

@@ -141,14 +141,17 @@ def test_every_status_flag(rig):
     assert r.status == 0 and r.ao_applied == (500, 600)
 
 
+@pytest.mark.slow
 def test_can_watchdog_trips_at_250_ms_and_latches(rig):
     board, node, daq, _ = rig
-    for _ in range(5):  # fed every ~0.2 s: well inside 250 ms, never trips
+    for _ in range(5):  # fed every ~0.15 s: inside 250 ms, never trips
         daq.exchange((700, 800))
-        time.sleep(0.2)
+        time.sleep(0.15)
     assert daq.exchange((700, 800)).status == 0
     time.sleep(0.3)  # no PUMP_CMD for 300 ms
     assert board.latched & Status.WDT_TRIPPED and board.applied == [0, 0]
+    (trip,) = node.wdt_trips_at
+    assert 0.25 <= trip - node.last_command_at < 0.25 + 0.02
     r = daq.exchange((700, 800))
     assert r.status == Status.WDT_TRIPPED | Status.OUTPUT_CLAMPED and r.ao_applied == (0, 0)
     r = daq.exchange((700, 800))
@@ -293,6 +296,7 @@ def test_unplugged_for_2_s_watchdog_zeroes_pumps_and_driver_reconnects(rig):
     assert node.injected["power_ups"] == 2
 
 
+@pytest.mark.slow
 def test_auto_clear_on_reconnect_policy():
     ch = channel_name()
     board = make_board()

@@ -41,9 +41,40 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-record", action="store_true", help="no MCAP recording (MemorySink)")
     p.add_argument("--no-live", action="store_true", help="record, but no live Rerun stream")
     p.add_argument("--live-url", default="",
-                   help="stream to this Rerun gRPC URL (default: the recorder's own live sink)")
+                   help="stream to this Rerun gRPC URL (default: a headless `rerun "
+                   "--serve-grpc` started for the benchmark)")
     p.add_argument("--keep", metavar="DIR", help="keep the recording in DIR")
     add_config_options(p)
+
+
+def start_rerun_server(stack: contextlib.ExitStack) -> str:
+    """A headless Rerun gRPC server (no viewer window) to receive the live stream."""
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "rerun", "--serve-grpc", "--port", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def stop() -> None:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+    stack.callback(stop)
+    t_end = time.monotonic() + 10
+    while time.monotonic() < t_end:  # wait until it listens
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        time.sleep(0.1)
+    return f"rerun+http://127.0.0.1:{port}/proxy"
 
 
 def bench_policy(cfg, h: float):
@@ -118,7 +149,9 @@ def run(args: argparse.Namespace):
     if not args.rate > 0:
         raise ValueError("--rate must be > 0")
     h = 1.0 / args.rate
-    cfg = resolve_config(args, {"loop.period_s": h, "daq.backend": "sim"})
+    # the benchmark measures overruns: it must not trip on a burst of them (it reports them)
+    cfg = resolve_config(args, {"loop.period_s": h, "daq.backend": "sim",
+                                "safety.overrun_burst": 1_000_000})
     spin_us = cfg.loop.spin_us if args.spin_us is None else args.spin_us
     cal = Calibration.from_config(cfg.calibration)
     naive_s = args.naive_duration if args.naive_duration is not None else min(args.duration, 10)
@@ -134,8 +167,11 @@ def run(args: argparse.Namespace):
             from rig.record import Recorder
 
             live = not args.no_live
+            live_url = ""
+            if live:
+                live_url = args.live_url or start_rerun_server(stack)
             sink = Recorder.start(out_dir, "bench_loop", cfg=cfg, device=info, live=live,
-                                  live_url=args.live_url if live else "")
+                                  live_url=live_url)
             time.sleep(1.0)  # let the recorder process (and its live sink) start up first
         loop = ControlLoop(daq, cal, cfg, clock=WallClock(spin_s=spin_us * 1e-6), sink=sink)
         res = loop.run(bench_policy(cfg, h), duration_s=args.duration)
@@ -179,6 +215,8 @@ def run(args: argparse.Namespace):
         lines.append(f"  host stalls over {STALL_US:g} us: {len(stalls)} (worst: "
                      + ", ".join(f"{s['lateness_us']:.0f} us at {s['t_s']:.1f} s" for s in worst)
                      + ")")
+    if res.reason != "duration":
+        lines.append(f"  the hard loop stopped early: {res.reason}")
     lines.append(f"  compute p99 {hard['compute_us']['p99']:.1f} us, rtt p99 "
                  f"{hard['rtt_us']['p99']:.1f} us; recorder dropped {rec.get('dropped', 0)}")
     del np

@@ -231,3 +231,23 @@ def test_start_can_device_slcan_free_running_tanks():
         # Free-running: the device clock follows wall time (10 ms ticks).
         assert abs((last.t_device_s - first.t_device_s) - elapsed) < 0.05
         assert daq.stats.timeouts == 0
+
+
+@pytest.mark.slow
+def test_rig_bench_can_runs_and_reports(capsys):
+    """The benchmark command itself (figures are not judged here, only that they exist)."""
+    import json
+
+    from rig.cli import main
+
+    assert main(["bench", "can", "--seconds", "0.2", "--faults", "0.01", "--codec-n", "200",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for t in ("virtual", "slcan"):
+        r = out["transports"][t]
+        assert r["exchanges"] > 0 and r["exchanges_per_s"] > 0 and r["failed"] == 0
+        f = out["with_faults"][t]
+        assert f["stats"]["crc_errors"] == f["injected"]["corrupt_status"]
+    assert set(out["codec"]["compiled_us"]) == {"encode_pump_cmd", "decode_status",
+                                                "decode_levels"}
+    assert main(["bench", "can", "--transports", "usb"]) == 2

@@ -4,6 +4,9 @@ Pure numpy (no scipy: `rig design` must start fast), exact time delays everywher
 Notation of paper/NOTES.md sections 1-3: model theta = (k, T, tau), rho = tau/(T + tau),
 a = 1/rho - 1 = T/tau, Tf = lam tau, Q = beta/k, Ke = beta/T, Tm = tau by default.
 
+Domain: 0 < rho <= RHO_MAX = 0.999 (ValueError beyond: T < tau/1000 puts lightly damped
+modes far up in frequency), lam > 0, beta >= 0.
+
 Public API (others call these; names and signatures are kept stable):
 
 - `mst(rho, beta, lam=1.0) -> float`: robustness index Mst = max_w max(|S|, |T|) of the
@@ -61,9 +64,12 @@ _GOLD = (math.sqrt(5.0) - 1.0) / 2.0
 # Nominal loop in normalised frequency
 
 
+RHO_MAX = 0.999  # beyond, T < tau/1000: lightly damped modes far up in frequency
+
+
 def _a(rho: float) -> float:
-    if not 0.0 < rho < 1.0:
-        raise ValueError(f"rho must be in (0, 1), got {rho}")
+    if not 0.0 < rho <= RHO_MAX:
+        raise ValueError(f"rho = tau/(T + tau) must be in (0, {RHO_MAX}], got {rho}")
     return 1.0 / rho - 1.0
 
 
@@ -96,13 +102,30 @@ def _w_hi(a: float, beta: float, lam: float) -> float:
     # Beyond w', |S| <= (1 + 1/(lam w'))/(1 - beta/(a w')) and |T| -> 0 like 1/w'; with
     # w' >= 15 (1/lam + beta/a) that bound is below 1.1, under any Mst of interest
     # (Mst >= |S(beta=0)| peak ~ 1.4), so no peak can hide past the grid.
-    return float(min(2000.0, max(60.0, 15.0 * (1.0 / lam + beta / a))))
+    return float(min(1e4, max(60.0, 15.0 * (1.0 / lam + beta / a))))
 
 
 def _grid(w_lo: float, w_knee: float, w_hi: float, dw: float) -> np.ndarray:
-    lo = np.geomspace(w_lo, w_knee, N_LOG, endpoint=False)
-    hi = np.arange(w_knee, w_hi + dw, dw)
-    return np.concatenate([lo, hi])
+    """Log-spaced (>= 40 per decade) to w_knee, step dw to 100, then step 4 dw (16 points per
+    turn of the delay's phase: peaks there are low, and _rhp_zeros bisects any phase jump)."""
+    n_log = max(N_LOG, int(40 * math.log10(w_knee / w_lo)))
+    lo = np.geomspace(w_lo, w_knee, n_log, endpoint=False)
+    mid = np.arange(w_knee, min(w_hi, 100.0), dw)
+    hi = np.arange(100.0, w_hi + 4 * dw, 4 * dw) if w_hi > 100.0 else np.array([w_hi])
+    return np.concatenate([lo, mid, hi])
+
+
+def _integrator_start(F: Callable[[np.ndarray], np.ndarray], w_lo: float) -> float:
+    """Lower the grid's first frequency until F = 1 + L is in the integrator's regime
+    (F ~ c0/(jw): |F| > 1e3 and arg F within 0.02 rad of -+pi/2), as _rhp_zeros assumes.
+    Every other factor of L must have settled to its DC value there (e.g. w << 1/T)."""
+    for _ in range(12):
+        w = np.array([w_lo])
+        v = F(w)[0] * 1j * w_lo  # ~ c0, real
+        if abs(F(w)[0]) > 1e3 and abs(v.imag) < 0.02 * abs(v):
+            return w_lo
+        w_lo /= 10.0
+    return math.nan
 
 
 def _rhp_zeros(F: Callable[[np.ndarray], np.ndarray], w: np.ndarray, P: int,
@@ -168,12 +191,16 @@ def _nominal(rho: float, beta: float, lam: float) -> tuple[bool, float, float]:
     if not (beta >= 0 and math.isfinite(beta)):
         raise ValueError(f"beta must be >= 0 and finite, got {beta}")
     a = _a(rho)
-    w = _grid(W_LO, W_KNEE, _w_hi(a, beta, lam), DW)
-    S, T = sensitivities(rho, beta, lam, w)
 
     def inv_s(x: np.ndarray) -> np.ndarray:
         return 1.0 / sensitivities(rho, beta, lam, x)[0]
 
+    # below w' ~ 1/max(1, lam, a) every factor but the integrator has settled
+    w_lo = _integrator_start(inv_s, W_LO / max(1.0, lam, a))
+    if math.isnan(w_lo):
+        raise ArithmeticError(f"no integrator regime found (rho={rho}, beta={beta})")
+    w = _grid(w_lo, W_KNEE, _w_hi(a, beta, lam), DW)
+    S, T = sensitivities(rho, beta, lam, w)
     if not _stable_from_count(_rhp_zeros(inv_s, w, 0, vals=1.0 / S)):
         return False, math.inf, math.inf
     ms = _refined_peak(np.abs(S), w, lambda x: _st_abs(a, beta, lam, x)[0])
@@ -265,12 +292,10 @@ def loop_is_stable(model_theta: tuple[float, float, float], lam: float, beta: fl
     def F(w: np.ndarray) -> np.ndarray:
         return 1.0 + K(w) * G(w)
 
-    # low end: deep in the integrator's region (|L| >> 1), so arg F there is arg L
-    w_lo = W_LO / tau
-    for _ in range(10):
-        if abs(F(np.array([w_lo]))[0]) > 1e3:
-            break
-        w_lo /= 100.0
+    # low end: deep in the integrator's region (F ~ c0/(jw)), below the model's corners
+    w_lo = _integrator_start(F, W_LO / max(tau, T, lam * tau))
+    if math.isnan(w_lo):
+        return False  # no integrator regime (G(0) = 0?): not a loop this check can certify
     w_hi = 60.0 / tau
     for _ in range(12):
         tail = np.geomspace(w_hi, 10.0 * w_hi, 400)
@@ -279,7 +304,8 @@ def loop_is_stable(model_theta: tuple[float, float, float], lam: float, beta: fl
         w_hi *= 10.0
     else:
         return False  # |L| does not roll off: not a loop this check can certify
-    w = np.concatenate([np.geomspace(w_lo, W_KNEE / tau, N_LOG, endpoint=False),
+    n_log = max(N_LOG, int(40 * math.log10(W_KNEE / tau / w_lo)))
+    w = np.concatenate([np.geomspace(w_lo, W_KNEE / tau, n_log, endpoint=False),
                         np.arange(W_KNEE / tau, w_hi, DW / tau), [w_hi]])
     # the linear part gets long for slow roll-off; past 200/tau switch to log spacing
     if w.size > 20000:

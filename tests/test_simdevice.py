@@ -1,0 +1,131 @@
+"""rig simdevice as a real subprocess, and rig check connecting to it over the real stack."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+from rig.cli import main
+
+pytestmark = pytest.mark.realtime
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@contextmanager
+def simdevice(tmp_path: Path, *argv: str) -> Iterator[tuple[subprocess.Popen, dict]]:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "simdevice", *argv, "--json"],
+                            cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], 20.0)
+        assert ready, "rig simdevice printed nothing within 20 s"
+        info = json.loads(proc.stdout.readline())
+        yield proc, info
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def stop(proc: subprocess.Popen) -> tuple[int, str]:
+    proc.send_signal(signal.SIGTERM)
+    _out, err = proc.communicate(timeout=10)
+    return proc.returncode, err
+
+
+def check(capsys, tmp_path: Path, *argv: str) -> dict:
+    rc = main(["check", "--json", "--logs", str(tmp_path / "logs"), *argv])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    return json.loads(cap.out)
+
+
+def test_serial_device_and_check_as_on_a_fresh_machine(tmp_path):
+    with simdevice(tmp_path, "serial", "--start-at-op") as (proc, info):
+        assert info["kind"] == "serial" and info["mode"] == "free-running"
+        assert Path(info["port"]).exists()
+        assert info["connect"] == ["--backend", "serial", "--port", info["port"]]
+        # rig check itself as a subprocess too, in an empty directory: nothing but the CLI
+        res = subprocess.run([sys.executable, "-m", "rig.cli", "check", *info["connect"],
+                              "--seconds", "1", "--json", "--logs", str(tmp_path / "logs")],
+                             cwd=tmp_path, capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0, res.stderr
+        r = json.loads(res.stdout)
+        assert r["device"]["backend"] == "serial"
+        assert r["device"]["device_id"] == info["device_id"]
+        assert r["levels_cm"][1] == pytest.approx(14.0, abs=0.5)  # at the operating point
+        assert all(0.02 < n < 0.1 for n in r["noise_cm"])
+        assert r["link"]["crc_errors"] == 0 and r["link"]["timeouts"] == 0
+        rc, err = stop(proc)
+    assert rc == 0 and "rig simdevice: stopped" in err
+
+
+def test_serial_faults_are_counted_and_sensor_faults_reported(capsys, tmp_path):
+    with simdevice(tmp_path, "serial", "--corrupt", "0.1", "--drop", "0.1",
+                   "--open-wire", "3", "--stuck", "4:1500") as (proc, info):
+        r = check(capsys, tmp_path, *info["connect"], "--seconds", "2",
+                  "--set", "loop.period_s=0.02")
+        link = r["link"]
+        assert link["crc_errors"] + link["timeouts"] > 0
+        assert r["samples"] + r["failed_exchanges"] == 100
+        assert "ADC_FAULT" in r["status"]["seen_flags"]
+        assert r["levels_counts"][2] == 0.0 and r["levels_counts"][3] == 1500.0
+        assert r["noise_counts"][3] == 0.0
+        rc, err = stop(proc)
+    assert rc == 0
+    dev = json.loads(err.rsplit(", device: ", 1)[1])
+    assert dev["answers_dropped"] > 0 and dev["answers_corrupted"] > 0
+
+
+def test_serial_lockstep_and_float_switch(capsys, tmp_path):
+    with simdevice(tmp_path, "serial", "--lockstep", "--period", "0.5",
+                   "--float-switch") as (proc, info):
+        assert info["mode"] == "lock-step" and info["period_s"] == 0.5
+        r = check(capsys, tmp_path, *info["connect"], "--seconds", "0.4",
+                  "--set", "loop.period_s=0.02", "--jog", "2", "3", "--for", "0.2")
+        assert "HIGH_LEVEL" in r["status"]["seen_flags"]
+        assert r["jog"]["stopped"] == "float switch (HIGH_LEVEL)"
+        stop(proc)
+
+
+@pytest.mark.slow  # python-can's slcan interface sleeps 2 s after opening the port
+def test_can_node_behind_slcan(capsys, tmp_path):
+    with simdevice(tmp_path, "can", "--slcan", "--start-at-op") as (proc, info):
+        assert info["interface"] == "slcan" and Path(info["channel"]).exists()
+        r = check(capsys, tmp_path, *info["connect"], "--seconds", "1")
+        assert r["device"]["backend"] == "can"
+        assert r["device"]["extra"]["nmt_state"] == "operational"
+        assert r["levels_cm"][1] == pytest.approx(14.0, abs=0.5)
+        assert r["link"]["timeouts"] == 0
+        rc, err = stop(proc)
+    assert rc == 0 and "answered" in err
+
+
+def test_can_on_the_virtual_bus_says_it_is_process_local(tmp_path):
+    with simdevice(tmp_path, "can", "--interface", "virtual", "--channel", "x") as (proc, info):
+        assert info["interface"] == "virtual" and "only from this process" in info["note"]
+        rc, _ = stop(proc)
+    assert rc == 0
+
+
+def test_bad_options_are_one_line_errors(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "rig.cli", "simdevice", "serial", "--corrupt",
+                          "1.5"], cwd=tmp_path, capture_output=True, text=True, timeout=30)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        "rig simdevice: error: --corrupt must be a probability in 0..1, got 1.5"]

@@ -85,7 +85,7 @@ def test_mst_matches_brute_force_dense_grid(rho, beta, lam):
     assert m - brute < 1e-6 * m  # and not above the true peak
 
 
-@pytest.mark.parametrize("rho", [0.005, 0.02, 0.1, 0.3, 0.5, 0.8, 0.95, 0.99])
+@pytest.mark.parametrize("rho", [1e-4, 0.005, 0.02, 0.1, 0.3, 0.5, 0.8, 0.95, 0.99, 0.999])
 @pytest.mark.parametrize("lam", [0.5, 1.0, 2.0])
 def test_nyquist_stability_matches_the_exact_boundary(rho, lam):
     bc = dz.critical_beta(rho)
@@ -176,7 +176,7 @@ def test_callable_plant_equals_tuple_plant():
 
 
 @pytest.mark.parametrize("lam", [0.5, 1.0, 2.0])
-@pytest.mark.parametrize("rho", [0.005, 0.05, 0.4969, 0.9, 0.99])
+@pytest.mark.parametrize("rho", [1e-4, 0.005, 0.05, 0.4969, 0.9, 0.99])
 def test_beta_for_round_trip(rho, lam):
     for target in (1.8, 2.0, 2.5, 3.0):
         b = dz.beta_for(rho, target, lam)
@@ -184,9 +184,11 @@ def test_beta_for_round_trip(rho, lam):
         assert abs(dz.mst(rho, b, lam) - target) < 1e-6
 
 
-def test_beta_for_rejects_unreachable_target():
+def test_beta_for_rejects_unreachable_target_and_out_of_domain_rho():
     with pytest.raises(ValueError, match="below what beta = 0 gives"):
         dz.beta_for(0.5, 1.3)
+    with pytest.raises(ValueError, match="rho"):
+        dz.beta_for(0.9999, 2.0)
 
 
 def test_stored_correlation_error_against_exact_roots():

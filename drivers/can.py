@@ -61,6 +61,7 @@ from drivers.base import (
 _FRAME_BITS = 135
 _WIRELESS = {"virtual"}  # interfaces with no wire time
 AUTO_CLEAR = ("never", "open", "reconnect")
+REOPEN_S = 0.5  # retry a failed interface this often
 
 
 @dataclass
@@ -117,6 +118,8 @@ class CanDAQ(DAQ):
         self._last_hb = 0.0
         self._lost_at = 0.0
         self._bus_failures = 0
+        self._reopen_at = 0.0
+        self._reopen_error = ""
         self._last_status = 0
         self._clear_next = False
         self._ticks: int | None = None
@@ -499,14 +502,23 @@ class CanDAQ(DAQ):
             self._clear_next = True
 
     def _reopen_bus(self) -> None:
-        self._event("bus_reopen", f"reopening {self.interface} channel {self.channel!r} "
-                    f"after {self._bus_failures} failures")
-        self._shutdown_bus()
+        """The interface failed (USB adapter unplugged, bus off): reopen it, at most every
+        REOPEN_S, then wait for the node's heartbeat as after any loss."""
+        now = time.monotonic()
+        if self._bus is None and now < self._reopen_at:
+            raise LinkLost(self._reopen_error)
+        if self._bus is not None:
+            self._event("bus_reopen", f"reopening {self.interface} channel {self.channel!r} "
+                        f"after {self._bus_failures} failures")
+            self._shutdown_bus()
         self._bus_failures = 0
+        if self._link == "up":
+            self._lost_at = self._last_hb
+        self._link = "lost"
         try:
             self._bus = self._open_bus()
         except PortAbsent as e:
-            self._bus = None
-            self._link = "lost"
-            raise LinkLost(str(e)) from e
-        self.stats.reconnects += 1
+            self._reopen_at = now + REOPEN_S
+            self._reopen_error = f"CAN interface lost: {e}"
+            raise LinkLost(self._reopen_error) from e
+        self._event("bus_reopen", f"{self.interface} channel {self.channel!r} open again")

@@ -251,3 +251,44 @@ def test_rig_bench_can_runs_and_reports(capsys):
     assert set(out["codec"]["compiled_us"]) == {"encode_pump_cmd", "decode_status",
                                                 "decode_levels"}
     assert main(["bench", "can", "--transports", "usb"]) == 2
+
+
+@pytest.mark.slow
+def test_usb_adapter_unplugged_and_replugged(tmp_path):
+    """The adapter itself disappears (its pty closes) and comes back under the same name (a
+    udev by-id symlink): bus errors counted, LinkLost while it is away, reconnected after."""
+    ch = channel_name("slcan")
+    board = make_board()
+    link = tmp_path / "ttyCAN0"
+    with CanNode(board, channel=ch) as node:
+        first = SlcanAdapter(ch).start()
+        link.symlink_to(first.port)
+        daq = CanDAQ(interface="slcan", channel=str(link), period_s=0.05, bus_kwargs=SLCAN)
+        with daq:
+            check_reading(daq.exchange((10, 20)), 0, (10, 20))
+            first.stop()
+            kinds = []
+            for _ in range(5):
+                t = time.monotonic()
+                with pytest.raises((DeviceSilent, LinkLost)) as e:
+                    daq.exchange((10, 20))
+                kinds.append(e.type)
+                assert time.monotonic() - t < daq.exchange_timeout_s + 0.02
+            assert kinds[0] is DeviceSilent and kinds[-1] is LinkLost
+            assert daq.stats.bus_errors >= 3
+            second = SlcanAdapter(ch).start()
+            try:
+                link.unlink()
+                link.symlink_to(second.port)
+                t_back = time.monotonic()
+                r = None
+                while r is None and time.monotonic() - t_back < 3.0:
+                    try:
+                        r = daq.exchange((10, 20))
+                    except (DeviceSilent, LinkLost):
+                        time.sleep(0.02)
+                assert r is not None and r.ai[0] > 0
+                assert daq.stats.reconnects == 1
+                assert node.state == codec.STATE_OPERATIONAL
+            finally:
+                second.stop()

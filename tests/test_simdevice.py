@@ -129,3 +129,48 @@ def test_bad_options_are_one_line_errors(tmp_path):
     assert res.returncode == 2
     assert res.stderr.strip().splitlines() == [
         "rig simdevice: error: --corrupt must be a probability in 0..1, got 1.5"]
+
+
+def test_check_against_a_can_node_on_the_virtual_bus(capsys, tmp_path):
+    # python-can's virtual bus lives in one process: the node runs here, as `rig simdevice can`
+    # builds it, and rig check connects through the real CAN driver
+    from rig.commands.simdevice import build_board
+    from rig.config import Config
+    from sim.can_node import CanNode
+
+    board = build_board(Config(), lockstep_period_s=None, start_at_op=True)
+    with CanNode(board, interface="virtual", channel="check-test", node=3):
+        r = check(capsys, tmp_path, "--backend", "can", "--can-interface", "virtual",
+                  "--can-channel", "check-test", "--node", "3", "--seconds", "1")
+    assert r["device"]["extra"]["node"] == 3
+    assert r["levels_cm"][1] == pytest.approx(14.0, abs=0.5)
+    assert r["link"]["timeouts"] == 0 and r["status"]["seen"] == 0
+
+
+@pytest.mark.slow
+def test_serial_unplug_and_replug_is_survived(capsys, tmp_path):
+    with simdevice(tmp_path, "serial", "--link-dir", str(tmp_path / "by-id"), "--name", "tankdaq",
+                   "--unplug-at", "1.0", "--unplug-for", "1.0") as (proc, info):
+        assert info["port"] == str(tmp_path / "by-id" / "tankdaq")
+        r = check(capsys, tmp_path, *info["connect"], "--seconds", "4")
+        assert r["link"]["reconnects"] >= 1
+        assert r["failed_exchanges"] > 0  # the loss was reported, not hidden
+        assert r["samples"] > 15  # and reading went on after the replug
+        kinds = [e["kind"] for e in r["events"]]
+        assert "link_lost" in kinds and "reconnected" in kinds
+        rc, err = stop(proc)
+    assert rc == 0 and "device unplugged" in err and "plugged back in" in err
+
+
+@pytest.mark.slow
+def test_jog_stops_at_once_when_the_link_fails(capsys, tmp_path):
+    with simdevice(tmp_path, "serial", "--link-dir", str(tmp_path / "by-id"), "--name", "t",
+                   "--start-at-op", "--unplug-at", "2.0", "--unplug-for", "1.0") as (proc, info):
+        r = check(capsys, tmp_path, *info["connect"], "--seconds", "1", "--jog", "2", "3",
+                  "--for", "6")
+        stop(proc)
+    j = r["jog"]
+    assert j["stopped"].startswith("link failure"), j
+    assert j["ran_s"] < 1.5  # the unplug came within 1.5 s of the jog's start
+    assert r["link"]["reconnects"] >= 1  # and the levels after it were read once back
+    assert j["levels_after_cm"][1] == pytest.approx(14.0, abs=1.0)

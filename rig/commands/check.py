@@ -112,14 +112,16 @@ def two_point(cm1: float, counts1: float, cm2: float, counts2: float) -> tuple[f
 class _Reader:
     """Paced exchanges at the loop period with fixed outputs; collects what came back."""
 
-    def __init__(self, daq, period_s: float):
+    def __init__(self, daq, period_s: float, give_up_s: float = 10.0):
         self.daq = daq
         self.period_s = period_s
+        self.give_up_s = give_up_s  # a link failing for longer than this ends the command
         self.failures = 0
         self.status_seen = 0
         self.last_status = 0
 
-    def read(self, seconds: float, ao: tuple[int, ...], on_sample=None) -> list:
+    def read(self, seconds: float, ao: tuple[int, ...], on_sample=None,
+             on_failure=None) -> list:
         import time
 
         from drivers.base import DAQError
@@ -128,8 +130,12 @@ class _Reader:
         n = max(2, int(round(seconds / self.period_s)))
         out = []
         t0 = time.monotonic()
-        fails_in_row = 0
-        for k in range(n):
+        failing_since = None
+        k = -1
+        while True:  # n periods, and on until one valid answer (or give_up_s of failures)
+            k += 1
+            if k >= n and out:
+                break
             delay = t0 + k * self.period_s - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
@@ -137,11 +143,15 @@ class _Reader:
                 raw = self.daq.exchange(ao)
             except DAQError as e:
                 self.failures += 1
-                fails_in_row += 1
-                if fails_in_row >= 10:
-                    raise RigError(f"the DAQ failed 10 exchanges in a row: {e}") from e
+                now = time.monotonic()
+                failing_since = now if failing_since is None else failing_since
+                if now - failing_since > self.give_up_s:
+                    raise RigError(f"the DAQ has failed every exchange for "
+                                   f"{now - failing_since:.1f} s: {e}") from e
+                if on_failure is not None and on_failure(e):
+                    break
                 continue
-            fails_in_row = 0
+            failing_since = None
             self.status_seen |= raw.status
             self.last_status = raw.status
             out.append(raw)
@@ -214,14 +224,18 @@ def _jog(daq, reader: _Reader, cfg, cal, pump: int, volts: float, seconds: float
                 return True
         return False
 
+    def link_failed(e) -> bool:
+        why["stopped"] = f"link failure ({e})"
+        return True
+
     human(f"jog: pump {pump} at {volts:g} V for {seconds:g} s (safety limits active)")
-    failures0 = reader.failures
+    run = []
     try:
-        run = reader.read(seconds, ao, on_sample=check)
+        run = reader.read(seconds, ao, on_sample=check, on_failure=link_failed)
+    except RigError:
+        pass  # no valid answer at all: the reason is in why["stopped"]
     finally:
         after = reader.read(max(0.2, 2 * reader.period_s), zero)  # outputs back to 0 at once
-    if reader.failures > failures0 and why["stopped"] == "time":
-        why["stopped"] = "time (with link failures)"
     lv1 = list(cal.levels_cm(after[-1].ai))
     return {"pump": pump, "volts": volts, "requested_s": seconds,
             "ran_s": len(run) * reader.period_s, "stopped": why["stopped"],
@@ -345,7 +359,7 @@ def run(args: argparse.Namespace) -> int:
         info = daq.describe()
         result["device"] = _device_dict(daq, info)
         say(_device_text(result["device"]))
-        reader = _Reader(daq, cfg.loop.period_s)
+        reader = _Reader(daq, cfg.loop.period_s, give_up_s=cfg.daq.serial.reconnect_s + 1.0)
         zero = (0,) * info.n_ao
         raws = reader.read(args.seconds, zero)
         stats = channel_stats([r.ai for r in raws], cal)

@@ -61,9 +61,9 @@ from __future__ import annotations
 import contextlib
 import math
 import signal
+import struct
 import threading
 import time
-from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -87,6 +87,8 @@ _ROW_ORDER = ("t_s", "cycle", "wall_ns", "experiment", "level1_cm", "level2_cm",
               "level4_cm", "level1_counts", "level2_counts", "level3_counts", "level4_counts",
               "pump1_cmd_v", "pump2_cmd_v", "pump1_applied_v", "pump2_applied_v", "setpoint_cm",
               "r_prime", "dhat", "u", "status", "lateness_us", "compute_us", "rtt_us", "missed")
+_READING_HAS_DICT = hasattr(object.__new__(Reading), "__dict__") and set(
+    Reading.__dataclass_fields__) == {"raw", "levels_cm", "pumps_applied_v"}
 if SAMPLE_FIELDS != _ROW_ORDER:  # pragma: no cover
     raise ImportError("rig.loop builds rows in the old rig.sample.SAMPLE_FIELDS order: update "
                       "ControlLoop._periods and _ROW_ORDER")
@@ -177,13 +179,16 @@ class ControlLoop:
             if granted.get("refused"):
                 self._event("realtime", "real-time settings refused: "
                             + ", ".join(granted["refused"]), 0.0, granted=granted)
-        data = array("d")
+        # this run's rows, preallocated (n_total rows at most; untouched pages cost nothing)
+        data = np.empty((n_total, N_FIELDS))
+        self._n_rows = 0
         trip: Violation | None = None
         reason = "duration"
         k_done = 0
         missed_total = 0
         try:
-            trip, reason, k_done, missed_total = self._periods(policy, n_total, experiment, data)
+            trip, reason, k_done, missed_total = self._periods(policy, n_total, experiment,
+                                                               data)
         except BaseException as e:  # noqa: BLE001 - whatever happens, leave the rig safe
             reason = ("interrupted" if isinstance(e, KeyboardInterrupt)
                       else f"error: {type(e).__name__}: {e}")
@@ -199,8 +204,7 @@ class ControlLoop:
             reason = f"trip: {trip.message}"
         elif self.zero_on_exit or reason != "duration" and reason != "done":
             self._zero_outputs()
-        arr = np.frombuffer(data, dtype=np.float64).reshape(-1, N_FIELDS) if len(data) else \
-            np.zeros((0, N_FIELDS))
+        arr = data[: self._n_rows]
         columns = {name: arr[:, i].copy() for i, name in enumerate(SAMPLE_FIELDS)}
         n_rows = arr.shape[0]
         timing = timing_summary(columns, k_done, missed_total)
@@ -212,7 +216,7 @@ class ControlLoop:
                          trip=trip.as_dict() if trip is not None else None)
 
     # ------------------------------------------------------------------ the periods
-    def _periods(self, policy: Policy, n_total: int, experiment: int, data: array
+    def _periods(self, policy: Policy, n_total: int, experiment: int, data: np.ndarray
                  ) -> tuple[Violation | None, str, int, int]:
         """The periods of one run. Written for speed (virtual time runs >= 100 000 periods
         per second): locals only, the 4 sensors and 2 pumps of the TankDAQ unrolled, the row
@@ -223,7 +227,14 @@ class ControlLoop:
         wall_off = clock.wall_ns(0.0)  # wall_ns(t) = t * 1e9 + wall_off on both clocks
         exchange = daq.exchange
         check, limit = sup.check, sup.limit
-        push, extend = sink.push, data.extend
+        push = sink.push
+        # rows are packed into `data` (struct.pack_into: 3x faster than array.extend, and no
+        # reallocation inside a period); self._n_rows counts them
+        pack_row = struct.Struct(f"={N_FIELDS}d").pack_into
+        buf = memoryview(data).cast("B")
+        row_bytes = 8 * N_FIELDS
+        n_rows = 0
+        new = object.__new__
         perf = time.perf_counter
         realtime = clock.realtime
         z0, z1, z2, z3 = (float(v) for v in cal.level_zero_counts[:4])
@@ -282,17 +293,28 @@ class ControlLoop:
                 self._trip(v, t_s)
                 row = self._trip_row(raw, t_s, cycle0 + k, int(wake * 1e9) + wall_off, late,
                                      tx - tw, missed, expf)
-                extend(row)
+                pack_row(buf, n_rows * row_bytes, *row)
+                self._n_rows = n_rows + 1
                 push(row)
                 return v, "trip", k + 1, missed_total
             a0, a1, a2, a3 = ai
             levels = ((a0 - z0) * g0, (a1 - z1) * g1, (a2 - z2) * g2, (a3 - z3) * g3)
             p0, p1 = raw.ao_applied
             applied_v = (p0 * cv0, p1 * cv1)
-            reading = Reading(raw, levels, applied_v)
+            # Reading(raw, levels, applied_v) without the frozen dataclass's __init__ (three
+            # object.__setattr__ calls): same object, a third of the cost
+            if _READING_HAS_DICT:
+                reading = new(Reading)
+                rd = reading.__dict__
+                rd["raw"] = raw
+                rd["levels_cm"] = levels
+                rd["pumps_applied_v"] = applied_v
+            else:  # pragma: no cover - Reading grew __slots__
+                reading = Reading(raw, levels, applied_v)
             if not policy_started:
                 policy_started = True
                 policy.start(reading)
+                step = policy.step  # start() may bind a faster step (MudePolicy does)
             cmd = step(t_s, reading)
             volts = limit(list(cmd.pumps_v), t_s)
             u0, u1 = volts
@@ -308,7 +330,9 @@ class ControlLoop:
                    u0, u1, applied_v[0], applied_v[1],
                    cmd.setpoint_cm, cmd.r_prime, cmd.dhat, cmd.u, status,
                    late * 1e6 if realtime else 0.0, (tc - tx) * 1e6, rtt * 1e6, missed]
-            extend(row)
+            pack_row(buf, n_rows * row_bytes, *row)
+            n_rows += 1
+            self._n_rows = n_rows
             push(row)
             missed = 0
             k += 1

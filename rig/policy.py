@@ -144,7 +144,6 @@ class MudePolicy:
         self.cv, self.mv, self.dist, self.n_ao = cv, mv, dist, n_ao
         self.fast = fast and isinstance(controller.core, FullMude)
         self._hold = [0.0] * n_ao
-        self._step = self._reference_step
 
     @classmethod
     def from_design(cls, design, *, u0: float, y0: float, u_min: float, u_max: float,
@@ -160,10 +159,12 @@ class MudePolicy:
         self._hold = [float(v) for v in reading.pumps_applied_v[: self.n_ao]]
         self.controller.reset(reading.levels_cm[self.cv], reading.pumps_applied_v[self.mv],
                               self.setpoint.value(0.0))
-        self._step = fused_mude_step(self) if self.fast else self._reference_step
+        # the fused closure replaces the method on this instance (one call less per period)
+        self.step = fused_mude_step(self) if self.fast else self._reference_step
 
     def step(self, t_s: float, reading: Reading) -> Command:
-        return self._step(t_s, reading)
+        """Before start(): the reference step; start() rebinds it (see the class doc)."""
+        return self._reference_step(t_s, reading)
 
     def _reference_step(self, t_s: float, reading: Reading) -> Command:
         ctrl = self.controller

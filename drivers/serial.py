@@ -152,6 +152,7 @@ class SerialDAQ(DAQ):
         budget_end = t0 + self.exchange_timeout_s
         failure: DAQError | None = None
         timeout = self.request_timeout_s
+        first_seq: int | None = None
         for attempt in range(2):
             if attempt:
                 timeout = min(self.request_timeout_s, budget_end - time.monotonic())
@@ -160,9 +161,12 @@ class SerialDAQ(DAQ):
                 self.stats.retries += 1
                 self._event("retry", f"retrying EXCHANGE after: {failure}")
             try:
-                return self._exchange_once(ao, timeout)
+                # The retry also takes a late answer to the first attempt: the same outputs
+                # were asked, so it is as genuine as its own (which then arrives stale).
+                return self._exchange_once(ao, timeout, first_seq)
             except _AttemptFailed as e:
                 failure = e.error
+                first_seq = self._seq
         assert failure is not None
         raise failure
 
@@ -343,9 +347,10 @@ class SerialDAQ(DAQ):
         assert failure is not None
         raise failure
 
-    def _exchange_once(self, ao: tuple[int, ...], timeout_s: float) -> RawReading:
+    def _exchange_once(self, ao: tuple[int, ...], timeout_s: float,
+                       also_seq: int | None = None) -> RawReading:
         t0 = time.monotonic()
-        frame = self._transact(sc.EXCHANGE, sc.pack_exchange_request(ao), timeout_s)
+        frame = self._transact(sc.EXCHANGE, sc.pack_exchange_request(ao), timeout_s, also_seq)
         rtt = time.monotonic() - t0
         try:
             a = sc.unpack_exchange_answer(frame.payload, self._n_ai, self._n_ao)
@@ -410,8 +415,10 @@ class SerialDAQ(DAQ):
             self._ser.timeout = t
             self._timeout_set = t
 
-    def _transact(self, ftype: int, payload: bytes, timeout_s: float) -> sc.Frame:
-        """Send one request, wait for its answer (same SEQ) until the deadline.
+    def _transact(self, ftype: int, payload: bytes, timeout_s: float,
+                  also_seq: int | None = None) -> sc.Frame:
+        """Send one request, wait for its answer (same SEQ, or `also_seq`: an earlier
+        attempt of the same request) until the deadline.
 
         Returns the answer frame (type = ftype | 0x80). Raises _AttemptFailed for a curable
         failure (timeout, CRC error, NACK 1, wrong type), DeviceNack for another NACK code,
@@ -440,7 +447,7 @@ class SerialDAQ(DAQ):
             while True:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    answer = self._account(dec.flush(), seq, name)
+                    answer = self._account(dec.flush(), seq, name, also_seq)
                     self._count_garbage(garbage0, crc0, name)
                     if answer is not None:
                         return self._check_type(answer, want, name)
@@ -451,7 +458,7 @@ class SerialDAQ(DAQ):
                 data = ser.read(_needed(dec))
                 if not data:
                     continue  # the deadline check above ends it
-                answer = self._account(dec.feed(data), seq, name)
+                answer = self._account(dec.feed(data), seq, name, also_seq)
                 if answer is not None:
                     self._count_garbage(garbage0, crc0, name)
                     return self._check_type(answer, want, name)
@@ -462,7 +469,8 @@ class SerialDAQ(DAQ):
         except (pyserial.SerialException, OSError) as e:
             raise self._link_lost(e) from None
 
-    def _account(self, frames: list, seq: int, name: str) -> sc.Frame | None:
+    def _account(self, frames: list, seq: int, name: str,
+                 also_seq: int | None = None) -> sc.Frame | None:
         """Count received frames; return the one answering `seq` (stale ones are dropped)."""
         answer = None
         for f in frames:
@@ -471,7 +479,7 @@ class SerialDAQ(DAQ):
             # echoes may be corrupted too; the device answers in order and only this request
             # is outstanding (leftovers were flushed before sending it): it is ours.
             nack1 = f.type == sc.NACK and f.payload == b"\x01" and seq >= 0
-            if (f.seq != seq and not nack1) or answer is not None:
+            if (f.seq != seq and f.seq != also_seq and not nack1) or answer is not None:
                 self.stats.seq_mismatches += 1
                 self._event("seq_mismatch", f"dropped a stale {sc.type_name(f.type)} with SEQ "
                             f"{f.seq} while waiting for {name} SEQ {seq & 0xFF}")

@@ -202,22 +202,33 @@ def test_no_node_and_no_interface_are_clear_errors():
         CanDAQ(interface="nosuchbus", channel="x").open()
 
 
-def test_node_reset_behind_the_drivers_back_is_restarted(rig):
+@pytest.mark.parametrize("command,state", [
+    (codec.NMT_RESET, codec.STATE_PRE_OPERATIONAL),
+    (codec.NMT_PRE_OPERATIONAL, codec.STATE_PRE_OPERATIONAL),
+    (codec.NMT_STOP, codec.STATE_STOPPED),
+])
+@pytest.mark.parametrize("target", [0, 1])
+def test_node_taken_out_of_operational_behind_the_drivers_back_is_restarted(
+        rig, command, state, target):
     board, node, daq, ch = rig
     daq.exchange((300, 300))
     with can.Bus(interface="virtual", channel=ch) as other_host:
-        other_host.send(can.Message(arbitration_id=0, data=codec.encode_nmt(codec.NMT_RESET, 0),
-                                    is_extended_id=False))
-    time.sleep(0.05)
-    assert node.state == codec.STATE_PRE_OPERATIONAL and board.applied == [0, 0]
+        for to in (2, target):  # an NMT for another node id changes nothing here
+            other_host.send(can.Message(arbitration_id=0, data=codec.encode_nmt(command, to),
+                                        is_extended_id=False))
+            time.sleep(0.05)
+            if to == 2:
+                assert node.state == codec.STATE_OPERATIONAL
+    assert node.state == state and board.applied == [0, 0] and board.watchdog_ms == 0
     results = []
     for _ in range(5):
         try:
             results.append(daq.exchange((300, 300)))
         except DeviceSilent:
             results.append(None)
-    assert node.state == codec.STATE_OPERATIONAL
+    assert node.state == codec.STATE_OPERATIONAL and board.watchdog_ms == 250
     assert results[-1] is not None and results[-1].ao_applied == (300, 300)
+    assert results[-1].status == 0  # leaving operational is not a fault
     assert daq.stats.reconnects == 1 and daq.stats.nmt_starts == 2
     assert "reconnected" in {e.kind for e in daq.poll_events()}
 

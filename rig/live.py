@@ -9,14 +9,19 @@ message_log_time), so the live view and `rig review` use one blueprint (rig.blue
 
 The viewer may go away at any time (closed window, dead server): logging keeps going into
 the SDK's sink, which drops what it cannot deliver; an exception from Rerun disables the
-live view for the rest of the run (one line on stderr) and never stops the recording.
+live view for the rest of the run (one line on stderr) and never stops the recording. All
+Rerun calls run on a sender thread of the recorder process (see LiveStream).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import queue
 import sys
+import threading
 import uuid
+from pathlib import Path
 
 import numpy as np
 
@@ -44,47 +49,93 @@ def decimate(t_s: np.ndarray, rate_hz: float, last_bin: float) -> tuple[np.ndarr
 
 
 class LiveStream:
-    def __init__(self, rec, rate_hz: float) -> None:
-        self.rec = rec
-        self.rate_hz = rate_hz
+    """Decimates in the recorder's main loop; all Rerun calls happen on one sender thread.
+
+    Spawning a viewer or connecting to an absent one can block for seconds inside the SDK;
+    on its own thread that delays only the live view, never the MCAP file. The hand-over
+    queue is bounded: when the sender falls behind, live rows are dropped (counted).
+    """
+
+    def __init__(self, spec: dict) -> None:
+        self.spec = spec
+        self.rate_hz = float(spec.get("live_rate_hz", 20.0))
         self._last_bin = float("nan")
         self.logged = 0
+        self.dropped = 0
         self._dead = False
+        self._q: queue.Queue = queue.Queue(maxsize=1000)
+        self.rec = None
+        self._thread = threading.Thread(target=self._run, name="rig-live", daemon=True)
+        self._thread.start()
 
     @classmethod
-    def open(cls, spec: dict) -> LiveStream | None:
-        """Connect to spec["live_url"], or spawn a viewer; None (and a warning) if impossible."""
-        try:
-            import rerun as rr
+    def open(cls, spec: dict) -> LiveStream:
+        return cls(spec)
 
-            from rig.blueprint import build
-
-            rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()),
-                                     make_default=False, make_thread_default=False)
-            bp = build()
-            if spec.get("live_url"):
-                rec.connect_grpc(spec["live_url"], default_blueprint=bp)
-            else:
-                rec.spawn(default_blueprint=bp)
-            rec.send_recording_name(spec.get("recording_name", "rig"))
-        except Exception as e:  # no viewer binary, bad URL...: record anyway
-            print(f"rig: live view unavailable ({e}); recording continues", file=sys.stderr)
-            return None
-        return cls(rec, float(spec.get("live_rate_hz", 20.0)))
-
-    def _guard(self, fn, *args) -> None:
+    # ------------------------------------------------------------------ recorder loop side
+    def _put(self, item: tuple) -> None:
         if self._dead:
             return
         try:
-            fn(*args)
-        except Exception as e:
-            self._dead = True
-            print(f"rig: live view stopped ({e}); recording continues", file=sys.stderr)
+            self._q.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
 
     def samples(self, block: np.ndarray) -> None:
         keep, self._last_bin = decimate(block[:, INDEX["t_s"]], self.rate_hz, self._last_bin)
         if len(keep):
-            self._guard(self._send_samples, block[keep])
+            self._put(("samples", block[keep]))
+
+    def event(self, m: dict) -> None:
+        self._put(("event", m))
+
+    def ift(self, m: dict) -> None:
+        self._put(("ift", m))
+
+    def flush(self) -> None:
+        pass  # the SDK's sink flushes on its own; never wait for a viewer here
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Give the viewer a moment for the last rows; never wait longer (it may be gone)."""
+        self._put(("close", None))
+        self._thread.join(timeout)
+
+    # ------------------------------------------------------------------ sender thread
+    def _run(self) -> None:
+        try:
+            self.rec = self._connect()
+        except Exception as e:  # no viewer binary, bad URL...: record anyway
+            self._dead = True
+            print(f"rig: live view unavailable ({e}); recording continues", file=sys.stderr)
+            return
+        send = {"samples": self._send_samples, "event": self._send_event, "ift": self._send_ift}
+        while True:
+            kind, item = self._q.get()
+            if kind == "close":
+                with contextlib.suppress(Exception):
+                    self.rec.flush(timeout_sec=1.0)
+                return
+            try:
+                send[kind](item)
+            except Exception as e:
+                self._dead = True
+                print(f"rig: live view stopped ({e}); recording continues", file=sys.stderr)
+                return
+
+    def _connect(self):
+        import rerun as rr
+
+        from rig.blueprint import build
+
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()),
+                                 make_default=False, make_thread_default=False)
+        bp = build()
+        url = self.spec.get("live_url") or spawn_viewer()
+        # connect_grpc may wait seconds for an absent server, but releases the GIL meanwhile
+        # (measured); rr.spawn() instead held the GIL for up to 6 s while its viewer started
+        rec.connect_grpc(url, default_blueprint=bp)
+        rec.send_recording_name(self.spec.get("recording_name", "rig"))
+        return rec
 
     def _send_samples(self, rows: np.ndarray) -> None:
         import rerun as rr
@@ -96,9 +147,6 @@ class LiveStream:
                         recording=self.rec)
         self.logged += len(rows)
 
-    def event(self, m: dict) -> None:
-        self._guard(self._send_event, m)
-
     def _send_event(self, m: dict) -> None:
         import rerun as rr
 
@@ -107,9 +155,6 @@ class LiveStream:
         if m.get("data"):
             text += " " + json.dumps(m["data"], default=str)
         self.rec.log(EVENT_ENTITY + "/log", rr.TextLog(text, level=_level(m["kind"])))
-
-    def ift(self, m: dict) -> None:
-        self._guard(self._send_ift, m)
 
     def _send_ift(self, m: dict) -> None:
         import pyarrow as pa
@@ -124,22 +169,43 @@ class LiveStream:
                                                             components={"message": row}),
                         recording=self.rec)
 
-    def flush(self) -> None:
-        pass  # the SDK's sink flushes on its own; never wait for a viewer here
 
-    def close(self) -> None:
-        if self._dead:
-            return
-        try:
-            self.rec.flush(timeout_sec=2.0)
-        except TypeError:
-            self.rec.flush()
-        except Exception:
-            pass
-        try:
-            self.rec.disconnect()
-        except Exception:
-            pass
+VIEWER_PORT = 9876  # Rerun's default: a viewer the user already has open is reused
+
+
+def viewer_binary() -> str:
+    """The real viewer binary (the pip `rerun` command is a Python wrapper around it)."""
+    import shutil
+
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.is_file():
+            return str(exe)
+    except ImportError:
+        pass
+    exe = shutil.which("rerun")
+    if not exe:
+        raise RuntimeError("no rerun viewer installed (pip install rerun-sdk)")
+    return exe
+
+
+def spawn_viewer(port: int = VIEWER_PORT) -> str:
+    """Start a viewer on `port` unless one listens there already; return its gRPC URL.
+
+    The viewer runs in its own session: it outlives the run and closing it harms nothing.
+    """
+    import socket
+    import subprocess
+
+    with socket.socket() as s:
+        listening = s.connect_ex(("127.0.0.1", port)) == 0
+    if not listening:
+        subprocess.Popen([viewer_binary(), "--port", str(port), "--memory-limit", "25%"],
+                         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                         start_new_session=True)
+    return f"rerun+http://127.0.0.1:{port}/proxy"
 
 
 def _level(kind: str) -> str:

@@ -167,6 +167,24 @@ class Recorder:
             why = msg.get("error") or f"exit code {proc.returncode}"
             raise RigError(f"the recorder process could not start writing {self.path}: {why}")
 
+    @staticmethod
+    def _read_summary(proc: subprocess.Popen, timeout: float) -> dict:
+        """The recorder process's last line: its counts, sent once the file is finished."""
+        fd = proc.stdout.fileno()
+        deadline = time.monotonic() + timeout
+        buf = b""
+        while (left := deadline - time.monotonic()) > 0:
+            if not select.select([fd], [], [], left)[0]:
+                break
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                break
+            buf += chunk
+            for line in buf.splitlines():
+                if line.startswith(b"{") and b'"samples"' in line:
+                    return json.loads(line)
+        return {}
+
     def __enter__(self) -> Recorder:
         return self
 
@@ -253,14 +271,13 @@ class Recorder:
             with contextlib.suppress(OSError):
                 proc.stdin.close()
             proc.stdin = None  # communicate() must not touch it again
+            self.summary = self._read_summary(proc, timeout)
             try:
-                out, _ = proc.communicate(timeout=timeout)
+                proc.wait(timeout=5.0)  # only the live view's last flush is left
             except subprocess.TimeoutExpired:
                 proc.kill()
-                out, _ = proc.communicate()
-            lines = [ln for ln in (out or b"").decode().splitlines() if ln.startswith("{")]
-            if lines:
-                self.summary = json.loads(lines[-1])
+                proc.wait()
+            proc.stdout.close()
             self.summary["returncode"] = proc.returncode
         if ring is not None:
             self.summary.setdefault("dropped", ring.dropped())

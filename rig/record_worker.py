@@ -219,9 +219,10 @@ def run(spec: dict, cmd_fd: int) -> dict:
     summary = {"samples": out.samples, "events": out.events, "ift_iterations": out.ift,
                "dropped": ring.dropped()}
     out.finish(summary)
-    if live:
-        live.close()
     ring.close()
+    _say(summary)  # the file is complete: the parent need not wait for the live view
+    if live:
+        live.close()  # bounded flush to the viewer; then main() exits without SDK teardown
     return summary
 
 
@@ -235,12 +236,13 @@ def main() -> int:
         line += chunk
     spec: dict[str, Any] = json.loads(line)
     try:
-        summary = run(spec, fd)
+        run(spec, fd)
     except Exception as e:
         _say({"error": f"{type(e).__name__}: {e}"})
         raise
-    _say(summary)
-    return 0
+    # skip interpreter teardown: Rerun's exit hooks wait seconds for an absent viewer
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def _say(obj: dict) -> None:

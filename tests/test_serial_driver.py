@@ -396,26 +396,39 @@ def test_a_different_device_after_replug_is_refused_and_estopped(board, tmp_path
 @pytest.mark.slow
 @pytest.mark.realtime
 def test_100hz_for_60s_no_crc_error_no_timeout(tmp_path):
+    """Free-running at wall-clock 100 Hz for 60 s: every exchange answered in time.
+
+    A pty hands bytes over through a kernel worker thread of normal priority, so on a host
+    whose cores are saturated by other work the pty alone can stall for 10 ms and more
+    (measured: raw pty round trip p99.9 9 ms, max 43 ms at load 2.5 on 2 cores): this test
+    needs a host that is not saturated, as the rig itself does.
+    """
     board = TankDAQBoard(plant())  # free-running: the plant follows the wall clock
     period, n = 0.01, 6000
+    failures: list[str] = []
     with SerialDevice(board, link_dir=tmp_path, record=True, priority=70) as dev, \
             SerialDAQ(port=dev.port, period_s=period, watchdog_ms=100) as daq, fifo(60):
         t_start = time.monotonic()
         rtts, t_dev = [], []
         for i in range(n):
             deadline = t_start + (i + 1) * period
-            r = daq.exchange((1000, 1900))
-            rtts.append(r.rtt_s)
-            t_dev.append(r.t_device_s)
+            try:
+                r = daq.exchange((1000, 1900))
+                rtts.append(r.rtt_s)
+                t_dev.append(r.t_device_s)
+            except DAQError as e:
+                failures.append(f"{i}: {e}")
             time.sleep(max(0.0, deadline - time.monotonic()))
         elapsed = time.monotonic() - t_start
         s = daq.stats
+        rtts.sort()
+        summary = (f"100 Hz x 60 s: rtt p50 {rtts[len(rtts) // 2] * 1e3:.3f} ms, p99 "
+                   f"{rtts[int(len(rtts) * 0.99)] * 1e3:.3f} ms, max {rtts[-1] * 1e3:.3f} ms; "
+                   f"{s}; load average {os.getloadavg()}; failures {failures[:3]}")
+        print(summary)
         assert 59.9 < elapsed < 61.0  # wall-clock 100 Hz, not lock-step
-        assert (s.crc_errors, s.timeouts, s.retries, s.garbage_bytes) == (0, 0, 0, 0)
-        assert s.seq_mismatches == 0 and s.protocol_errors == 0
-        assert board.wdt_trips == 0
+        assert (s.crc_errors, s.timeouts, s.retries, s.garbage_bytes) == (0, 0, 0, 0), summary
+        assert not failures and s.seq_mismatches == 0 and s.protocol_errors == 0, summary
+        assert board.wdt_trips == 0 and len(dev.record) == n
         # the device clock advanced with the wall clock, about one period per exchange
         assert t_dev[-1] - t_dev[0] == pytest.approx(elapsed - period, abs=0.1)
-        rtts.sort()
-        print(f"100 Hz x 60 s: rtt p50 {rtts[n // 2] * 1e3:.3f} ms, "
-              f"p99 {rtts[int(n * 0.99)] * 1e3:.3f} ms, max {rtts[-1] * 1e3:.3f} ms")

@@ -235,7 +235,10 @@ def fused_mude_step(policy: MudePolicy):
         iu = (iu + 1) % n
         ua = u + u0
         ul = umin if ua < umin else umax if ua > umax else ua
-        pumps = [hold[0], hold[1]] if two else list(hold)
+        if two:  # the TankDAQ: build the pair directly
+            other = hold[1 - mv] if dist_value is None else dist_value(t_s)
+            return Command((other, ul) if mv == 1 else (ul, other), c, rp, dhat, ua)
+        pumps = list(hold)
         pumps[mv] = ul
         if dist_value is not None:
             pumps[dist] = dist_value(t_s)

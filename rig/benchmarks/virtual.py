@@ -60,30 +60,64 @@ def run(args: argparse.Namespace):
             import pstats
 
             prof = cProfile.Profile()
+            c0 = time.process_time()
             t0 = time.perf_counter()
             prof.enable()
             res = loop.run(policy, duration_s=n * h)
             prof.disable()
             wall = time.perf_counter() - t0
+            cpu = time.process_time() - c0
             s = io.StringIO()
-            pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(18)
-            profile_text = s.getvalue()
+            st = pstats.Stats(prof, stream=s)
+            groups = _by_part(st)
+            st.sort_stats("tottime").print_stats(15)
+            profile_text = "where the time goes (own time under cProfile):\n" + "\n".join(
+                f"  {share * 100:5.1f} %  {part}" for part, share in groups) + "\n" + s.getvalue()
         else:
             t0 = time.perf_counter()
+            c0 = time.process_time()
             res = loop.run(policy, duration_s=n * h)
             wall = time.perf_counter() - t0
+            cpu = time.process_time() - c0
         rec = sink.close() if not args.no_record else {}
     rate = res.n_periods / wall
     result = {"periods": res.n_periods, "wall_s": wall, "periods_per_s": rate,
+              "cpu_s": cpu, "periods_per_cpu_s": res.n_periods / cpu if cpu > 0 else None,
               "us_per_period": 1e6 / rate, "virtual_s": res.n_periods * h,
               "speedup": res.n_periods * h / wall, "reason": res.reason,
               "recording": not args.no_record, "recorder": rec, "profiled": args.profile,
               "compute_us": res.timing["compute_us"], "rtt_us": res.timing["rtt_us"]}
     text = (f"rig bench virtual: {res.n_periods} periods in {wall:.2f} s: "
             f"{rate:,.0f} periods/s ({1e6 / rate:.2f} us/period, {result['speedup']:,.0f}x real "
-            f"time at h = {h:g} s); recording {'on' if result['recording'] else 'off'}"
+            f"time at h = {h:g} s; {res.n_periods / cpu:,.0f} per CPU second of the loop's "
+            f"process); recording {'on' if result['recording'] else 'off'}"
             f"{', dropped ' + str(rec.get('dropped', 0)) if rec else ''}; {res.reason}"
             f"{' (under cProfile: slower)' if args.profile else ''}")
     if profile_text:
         text += "\n" + profile_text
     return result, text
+
+
+SIM = "simulated rig: board, plant, backend (sim/, drivers/sim.py)"
+PARTS = (("sim/", SIM), ("drivers/", SIM), ("random.py", SIM),
+         ("rig/loop.py", "control loop (rig/loop.py)"), ("rig/policy.py", "MUDE policy"),
+         ("rig/safety.py", "supervisor"), ("rig/ring.py", "recorder ring push"),
+         ("rig/record.py", "recorder ring push"), ("rig/clock.py", "control loop (rig/loop.py)"))
+
+
+def _part(path: str) -> str:
+    return next((name for key, name in PARTS if key in path.replace("\\", "/")), "other")
+
+
+def _by_part(stats) -> list[tuple[str, float]]:
+    """Own time grouped by part of the loop, as shares of the total; a builtin's time
+    (struct.pack_into, perf_counter...) goes to the part that called it."""
+    totals: dict[str, float] = {}
+    for (path, _line, _func), (_cc, _nc, tt, _ct, callers) in stats.stats.items():
+        if path == "~" and callers:
+            for (cpath, _l, _f), (_a, _b, ctt, _d) in callers.items():
+                totals[_part(cpath)] = totals.get(_part(cpath), 0.0) + ctt
+        else:
+            totals[_part(path)] = totals.get(_part(path), 0.0) + tt
+    whole = sum(totals.values()) or 1.0
+    return sorted(((k, v / whole) for k, v in totals.items()), key=lambda kv: -kv[1])

@@ -194,7 +194,8 @@ class TuningConfig:
 
     iterations: int = _f(10, "IFT iterations", lo=0, hi=100)
     method: str = _f("best", "IFT method", choices=("best", "paper"))
-    excitation_cm: float = _f(1.0, "IFT excitation: expected peak level deviation from y0, cm",
+    excitation_cm: float = _f(1.0, "IFT excitation: peak level deviation of its fast part "
+                              "(pulses every excitation_period_s: show the delay), cm",
                               lo=0.0, lo_open=True, hi=10.0)
     experiment_s: float = _f(300.0, "length of one IFT experiment", lo=1.0)
     settle_s: float = _f(500.0, "settling time before each experiment, at least (the first "
@@ -207,11 +208,18 @@ class TuningConfig:
     disturbance_v: float = _f(1.5, "evaluation input disturbance on the disturbance pump, V "
                               "(sim: 1.5 V on pump 1 = 0.35 V on pump 2)",
                               lo=-12.0, hi=12.0)
-    excitation_period_s: float = _f(20.0, "period of the square-wave IFT excitation, s",
+    excitation_period_s: float = _f(40.0, "period of the fast part of the IFT excitation, s",
                                     lo=0.0, lo_open=True)
-    ref_peak_ratio: float = _f(1.5, "experiments 2/3 (r' = y1, u1) are scaled down to this "
-                               "times excitation_cm of expected peak level deviation", lo=0.0,
+    ref_peak_ratio: float = _f(1.0, "experiments 2/3 (r' = y1, u1) are scaled to this times "
+                               "the excitation's peak level deviation", lo=0.0,
                                lo_open=True, hi=100.0)
+    excitation_slow_cm: float = _f(2.0, "IFT excitation: peak level deviation of its slow "
+                                   "part (one period per experiment: shows the gain), cm",
+                                   lo=0.0, hi=10.0)
+    excitation_duty: float = _f(0.15, "IFT excitation: duty of its fast pulses (0.5 = "
+                                "square wave)", lo=0.0, lo_open=True, hi=0.5)
+    excitation_max_v: float = _f(0.3, "IFT excitation: largest r' below 0, V (keep the pump "
+                                 "above its dead band)", lo=0.0, lo_open=True)
     reg_kp: float = _f(0.05, "safe regulator (before identification): proportional gain, V/cm",
                        lo=0.0, hi=10.0)
     reg_ti_s: float = _f(100.0, "safe regulator: integral time, s (0 = no integral)", lo=0.0)

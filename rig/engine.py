@@ -24,6 +24,7 @@ Every end, good or bad, leaves the pumps at 0: the runner safe-stops the rig in 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import threading
@@ -218,10 +219,8 @@ class ProgressDisplay:
     def show(self) -> None:
         if self.stream is None:
             return
-        try:
+        with contextlib.suppress(OSError, ValueError):  # progress is best effort
             print(self.line(), file=self.stream, flush=True)
-        except (OSError, ValueError):  # closed stream: progress is best effort
-            pass
 
 
 # ---------------------------------------------------------------------------------------------
@@ -243,6 +242,7 @@ class Engine:
         self.retries = retries
         self.progress = progress or ProgressDisplay(stream=None)
         self.on_event = on_event
+        self.on_save: Callable[[str, Any], None] | None = None  # e.g. to the recording
         self.n_experiments = 0  # experiments seen this run (replayed or not): the step index
         self.virtual_s = 0.0  # loop time run by this process
         self.timing: list[dict] = []  # per-run loop timing figures of this process
@@ -301,6 +301,8 @@ class Engine:
         if isinstance(msg, Save):
             self.state.values[msg.key] = msg.value
             self.store.save(self.state)
+            if self.on_save is not None:
+                self.on_save(msg.key, msg.value)
             return None
         if isinstance(msg, Load):
             return self.state.values.get(msg.key)
@@ -351,6 +353,7 @@ class Engine:
                 "index": index, "attempts": attempt, "n_periods": out.n_periods,
                 "t_s": out.t_end_s, "settle_s": settle_s, "reason": out.reason,
                 "wall_s": time.monotonic() - wall0, "info": info, "seed": seed,
+                "timing": out.timing,
             }
             summary["file"] = self.store.save_columns(exp.key, out.columns)
             self.state.completed[exp.key] = summary
@@ -388,3 +391,140 @@ class Engine:
         if out.fault == "hard":
             raise SessionEnded("failed", f"{name}: {out.reason} at t = {out.t_end_s:.1f} s")
         return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The real runner: rig.loop.ControlLoop against a DAQ
+
+
+# Trips the session survives by retrying the experiment: the link glitched, the host was
+# late, or the device watchdog fired because the host stalled. Everything else the
+# supervisor trips on (float switch, ADC fault, implausible sensor, level limits, an ESTOP
+# someone latched) says the rig itself is not right: the session ends.
+TRANSIENT_RULES = frozenset({"link_loss", "overruns"})
+TRANSIENT_ERRORS = ("DeviceSilent", "ProtocolError", "DeviceNack", "LinkLost")
+
+
+def classify(result: Any) -> tuple[str | None, bool]:
+    """(fault kind, interrupted) of a rig.loop.RunResult."""
+    reason = result.reason
+    if result.completed:
+        return None, False
+    if reason == "interrupted":
+        return None, True
+    trip = result.trip
+    if trip is not None:
+        rule = trip.get("rule", "")
+        if rule in TRANSIENT_RULES:
+            return "transient", False
+        if rule == "device":
+            flags = trip.get("values", {}).get("flags", [])
+            return ("transient" if "ESTOP" not in flags else "hard"), False
+        return "hard", False
+    if reason.startswith("error:") and any(n in reason for n in TRANSIENT_ERRORS):
+        return "transient", False
+    return "hard", False
+
+
+class _Tap:
+    """The loop's sink seen through the progress display (and an optional per-row hook).
+
+    The per-row cost is one attribute store (plus the hook, when one is given: tests use it
+    to inject a fault at a given experiment time)."""
+
+    def __init__(self, inner: Any, progress: ProgressDisplay,
+                 hook: Callable[[list[float]], None] | None = None):
+        self.inner = inner
+        self._push = inner.push
+        self.progress = progress
+        self.hook = hook
+
+    def push(self, row: list[float]) -> None:
+        self._push(row)
+        self.progress.run_t_s = row[0]
+        if self.hook is not None:
+            self.hook(row)
+
+    def event(self, kind: str, message: str, t_s: float, **data: Any) -> None:
+        self.inner.event(kind, message, t_s, **data)
+
+    def dropped(self) -> int:
+        return self.inner.dropped()
+
+
+class LoopRunner:
+    """Runner over rig.loop.ControlLoop: one open DAQ and one loop for the whole session.
+
+    The loop is built with zero_on_exit=False so that a settle phase hands over to its
+    experiment bumplessly (the pending command goes out with the next run's first exchange);
+    safe_stop() zeroes the pumps at the end. virtual=True runs on rig.clock.VirtualClock
+    (the in-process simulator, or a simulated device in lock-step mode); else WallClock.
+    Noise reseeding (seed per experiment) reaches the simulated board of the sim backend;
+    other backends keep their own noise.
+    """
+
+    def __init__(self, cfg: Any, daq: Any, *, sink: Any, virtual: bool,
+                 progress: ProgressDisplay, hook: Callable[[list[float]], None] | None = None):
+        from drivers.calibration import Calibration
+        from rig.clock import VirtualClock, WallClock
+        from rig.loop import ControlLoop
+
+        self.cfg = cfg
+        self.daq = daq
+        clock = VirtualClock() if virtual else WallClock(spin_s=cfg.loop.spin_us * 1e-6)
+        self.loop = ControlLoop(daq, Calibration.from_config(cfg.calibration), cfg,
+                                clock=clock, sink=_Tap(sink, progress, hook),
+                                zero_on_exit=False)
+        self._stopped = False
+
+    def run(self, policy: Policy, duration_s: float, *, experiment: int, name: str,
+            seed: int | None) -> RunOutcome:
+        if seed is not None:
+            reseed_noise(self.daq, seed)
+        res = self.loop.run(policy, duration_s=duration_s, experiment=experiment)
+        fault, interrupted = classify(res)
+        t = res.columns["t_s"]
+        t_end = float(t[-1]) + self.loop.h if len(t) else 0.0
+        return RunOutcome(completed=res.completed, done=res.reason == "done",
+                          reason=res.reason, columns=res.columns, fault=fault,
+                          interrupted=interrupted, n_periods=res.n_periods, t_end_s=t_end,
+                          events=res.events, timing=res.timing)
+
+    def recover(self) -> None:
+        from drivers.base import DAQError
+
+        try:
+            self.daq.clear_faults()
+        except DAQError:
+            try:  # the link itself went: reconnect once, the next attempt shows if it holds
+                self.daq.close()
+                self.daq.open()
+                self.daq.clear_faults()
+            except DAQError:
+                pass
+
+    def safe_stop(self) -> None:
+        if self._stopped:
+            return
+        self._stopped = True
+        # one exchange with the pumps at 0; never raises (the device watchdog is the backstop)
+        with contextlib.suppress(Exception):
+            self.loop.close()
+        self.daq.safe_stop()  # outputs 0 again and ESTOP latched
+
+
+def reseed_noise(daq: Any, seed: int) -> bool:
+    """Restart a simulated board's sensor noise from seed. False when the DAQ has no
+    simulated board in this process (hardware, or a device served elsewhere)."""
+    board = getattr(daq, "board", None)
+    if board is None:
+        return False
+    reseed = getattr(board, "reseed", None)
+    if reseed is not None:
+        reseed(seed)
+        return True
+    rng = getattr(board, "_rng", None)  # boards without the hook: their noise generator
+    if rng is None:
+        return False
+    rng.seed(seed)
+    return True

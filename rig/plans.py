@@ -122,7 +122,7 @@ def identify(rig: Rig, *, remaining_s: float = math.nan) -> Plan:
            "step_v": op.step_v, "fit": model}
     yield Note("identified", f"FOPDT k = {out['k']:.4g} cm/V, T = {out['T']:.4g} s, "
                f"tau = {out['tau']:.4g} s at u0 = {u0:.4g} V, y0 = {rig.y0:.4g} cm",
-               theta=[out["k"], out["T"], out["tau"]], u0=u0)
+               {"theta": [out["k"], out["T"], out["tau"]], "u0": u0})
     yield Save("identify", out)
     return out
 
@@ -208,6 +208,93 @@ def ift_record(rig: Rig, res: ExperimentResult, u0: float, scale: float):
     return ift.Record(r=r, y=y, u=u, dhat=dhat, scale=scale)
 
 
+FIRST_SETTLE = 3.0
+
+
+def _peak_response(rig: Rig, r: np.ndarray, theta: tuple[float, float, float]) -> float:
+    """Peak |y| the independent loop would give for r' if theta were the plant (y = Gp0 r')."""
+    from rig.discrete import fopdt_response
+
+    return float(np.max(np.abs(fopdt_response(r, *theta, rig.h)))) if len(r) else 0.0
+
+
+def _headroom(rig: Rig, u0: float) -> tuple[float, float]:
+    """How far r' may go below and above 0: below, excitation_max_v (a pump has a dead band
+    below which it does not pump, often not far below u0: keep the loop linear); above,
+    80 % of the way to the pump's limit."""
+    tu = rig.cfg.tuning
+    return min(tu.excitation_max_v, 0.8 * (u0 - rig.u_min)), 0.8 * (rig.u_max - u0)
+
+
+def _fit(r: np.ndarray, down: float, up: float) -> float:
+    """The largest factor <= 1 that keeps r within [-down, up]."""
+    lo, hi = float(np.min(r)), float(np.max(r))
+    f = 1.0
+    if lo < 0:
+        f = min(f, down / -lo)
+    if hi > 0:
+        f = min(f, up / hi)
+    return f
+
+
+def _quarter_square(rig: Rig, period_s: float, n: int) -> np.ndarray:
+    """rig.ift's unit square wave entered a quarter period in: + for P/4, then alternating
+    every P/2, so the level swings symmetrically about where it started."""
+    from rig import ift
+
+    q = round(period_s / 4 / rig.h)
+    return ift.excitation(1.0, (n + q) * rig.h, rig.h, period_s=period_s)[q: q + n]
+
+
+def _pulse_train(rig: Rig, period_s: float, duty: float, n: int) -> np.ndarray:
+    """Zero-mean pulses: 1 - duty for duty x P, -duty for the rest of each period, entered
+    in the middle of a low part so that the level swings about where it started."""
+    phase = (np.arange(n) * rig.h / period_s + (1.0 + duty) / 2.0) % 1.0
+    return np.where(phase < duty, 1.0 - duty, -duty)
+
+
+def excitation(rig: Rig, theta: tuple[float, float, float], u0: float) -> np.ndarray:
+    """r' of e1 (and its repeat e1b): a fast and a slow part, both zero-mean and entered
+    so that the level swings about y0 from the start and the experiment ends near rest.
+
+    - fast (excitation_period_s): its edges show the delay. A square wave (rig.ift's) when
+      excitation_duty is 0.5, else asymmetric pulses: a pump's dead band leaves little
+      room below u0 and much above it, and the edges' height is what the delay estimate
+      lives on. Peak level deviation (by the model): excitation_cm.
+    - slow (one square-wave period per experiment): shows the gain. A plant with T much
+      longer than the fast period looks like the integrator k/T there, and k and T would
+      not be separable. Peak level deviation: excitation_slow_cm.
+    The sum is scaled down if it leaves the pump's headroom around u0 (see _headroom).
+    """
+    tu = rig.cfg.tuning
+    n = round(tu.experiment_s / rig.h)
+    if tu.excitation_duty == 0.5:
+        fast = _quarter_square(rig, tu.excitation_period_s, n)
+    else:
+        fast = _pulse_train(rig, tu.excitation_period_s, tu.excitation_duty, n)
+    slow = _quarter_square(rig, tu.experiment_s, n)
+    r = (fast * tu.excitation_cm / max(_peak_response(rig, fast, theta), 1e-12)
+         + slow * tu.excitation_slow_cm / max(_peak_response(rig, slow, theta), 1e-12))
+    return r * _fit(r, *_headroom(rig, u0))
+
+
+def reference(rig: Rig, spec: Any, records: dict, exc: np.ndarray,
+              theta: tuple[float, float, float], u0: float) -> tuple[np.ndarray, float]:
+    """r' for one experiment and its scale (rig.ift undoes it): e2 and e3 reuse e1's y and u,
+    scaled down so that the model's peak level deviation stays within ref_peak_ratio x
+    (excitation_cm + excitation_slow_cm) and r' within the pump's headroom."""
+    from rig import ift
+
+    base, _ = ift.reference_for(spec, records, exc)
+    if spec.reference == "excitation":
+        return base, 1.0
+    tu = rig.cfg.tuning
+    peak_y = _peak_response(rig, base, theta)
+    target = tu.ref_peak_ratio * (tu.excitation_cm + tu.excitation_slow_cm)
+    scale = min(target / max(peak_y, 1e-12), _fit(base, *_headroom(rig, u0)))
+    return base * scale, scale
+
+
 def run_ift(rig: Rig, theta0: tuple[float, float, float], u0: float, iterations: int,
             *, remaining_s: float = math.nan) -> Plan:
     """IFT iterations from theta0. Returns {theta: [theta per iteration, first = theta0],
@@ -225,6 +312,7 @@ def run_ift(rig: Rig, theta0: tuple[float, float, float], u0: float, iterations:
     guards: list[dict] = []
     previous = None
     stopped = ""
+    settled_here = False  # has this process run an IFT experiment yet (see min_s below)
     for i in range(1, iterations + 1):
         if i > 1:
             proposed = previous.next_theta
@@ -234,25 +322,33 @@ def run_ift(rig: Rig, theta0: tuple[float, float, float], u0: float, iterations:
             guards.append({"iteration": i, "proposed": list(proposed), **verdict.as_dict()})
             if not verdict.ok:
                 stopped = f"iteration {i}: safeguard refused every step: {verdict.reason}"
-                yield Note("safeguard", stopped, iteration=i, verdict=verdict.as_dict())
+                yield Note("safeguard", stopped, {"iteration": i, "verdict": verdict.as_dict()})
                 break
             if tuple(theta_run) != tuple(proposed):
-                yield Note("safeguard", f"iteration {i}: {verdict.reason}", iteration=i,
-                           verdict=verdict.as_dict())
+                yield Note("safeguard", f"iteration {i}: {verdict.reason}",
+                           {"iteration": i, "verdict": verdict.as_dict()})
             theta = tuple(float(x) for x in theta_run)
-        amp = tu.excitation_cm / theta[0]
-        exc = ift.excitation(amp, tu.experiment_s, rig.h, period_s=tu.excitation_period_s)
+        exc = excitation(rig, theta, u0)
         records: dict[str, Any] = {}
         for j, spec in enumerate(specs, 1):
             left = remaining_s - ((i - 1) * len(specs) + j - 1) * per_exp
             yield Progress("ift", i, iterations, j, len(specs), remaining_s=left)
-            r, scale = ift.reference_for(spec, records, exc, max_abs=amp * tu.ref_peak_ratio)
+            r, scale = reference(rig, spec, records, exc, theta, u0)
+            first = not settled_here
+            settled_here = True
 
-            def build(theta=theta, r=r):
+            # The loop does not act on a free response of the model's own dynamics, so what
+            # the previous experiment left decays with the plant's time constant: settle at
+            # least settle_s; the first experiment of this process starts from wherever the
+            # rig is (after the identification step, or an empty rig after a resume) and
+            # settles FIRST_SETTLE times as long.
+            min_s = tu.settle_s * (FIRST_SETTLE if first else 1.0)
+
+            def build(theta=theta, r=r, min_s=min_s):
                 ctrl = _independent(rig, theta, u0)
                 settle = IndependentLoop(ctrl, cv=rig.cv, mv=rig.mv, settle=True,
                                          band=op.settle_band_cm, window_s=op.settle_window_s,
-                                         min_s=tu.settle_s)
+                                         min_s=min_s)
                 return settle, _Experiment(settle, rig, r)
 
             res = yield Experiment(f"ift/i{i:02d}/{spec.name}", build,
@@ -268,8 +364,9 @@ def run_ift(rig: Rig, theta0: tuple[float, float, float], u0: float, iterations:
         previous = step
         thetas.append(list(step.next_theta))
     theta_final = thetas[-1] if not stopped else list(theta)
-    return {"theta": thetas, "theta_final": theta_final, "iterations": steps,
-            "safeguards": guards, "stopped": stopped}
+    summary = {"theta_final": theta_final, "safeguards": guards, "stopped": stopped}
+    yield Save("ift", summary)
+    return {"theta": thetas, "iterations": steps, **summary}
 
 
 # ---------------------------------------------------------------------------------------------

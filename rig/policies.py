@@ -140,9 +140,9 @@ class StepTest:
         if t_s < self.pre_s:
             return Command(_pumps(self.mv, self.u_before), u=self.u_before)
         after = t_s - self.pre_s
-        if math.isnan(self.t_settled):
-            if self.detector.push(reading.levels_cm[self.cv]) and after >= self.min_after_s:
-                self.t_settled = after
+        if (math.isnan(self.t_settled) and self.detector.push(reading.levels_cm[self.cv])
+                and after >= self.min_after_s):
+            self.t_settled = after
         done = not math.isnan(self.t_settled) and after >= 2.0 * self.t_settled
         return Command(_pumps(self.mv, self.u_after), u=self.u_after, done=done)
 

@@ -222,12 +222,14 @@ class SerialDAQ(DAQ):
     def _link_lost(self, e: BaseException) -> LinkLost:
         self._close_port()
         now = time.monotonic()
-        self._lost_at = now
+        if self._lost_at is None:  # (a loss during a reconnect keeps the first loss time)
+            self._lost_at = now
+            self._attempts_since_loss = 0
         self._backoff = self.backoff_s[0]
         self._next_attempt = now + self._backoff
-        self._attempts_since_loss = 0
-        msg = (f"serial link to {self.port} lost ({_reason(e)}); the device watchdog "
-               f"({self.watchdog_ms} ms) will stop the pumps; reconnecting")
+        wdt = (f"the device watchdog ({self.watchdog_ms} ms) will stop the pumps"
+               if self.watchdog_ms else "the device watchdog is OFF: the pumps keep running")
+        msg = f"serial link to {self.port} lost ({_reason(e)}); {wdt}; reconnecting"
         self._event("link_lost", msg, port=self.port)
         return LinkLost(msg)
 
@@ -253,6 +255,8 @@ class SerialDAQ(DAQ):
             self._close_port()
             self._backoff = min(self._backoff * 2, self.backoff_s[1])
             self._next_attempt = time.monotonic() + self._backoff
+            self._event("reconnect_failed", f"reconnect attempt {self._attempts_since_loss} to "
+                        f"{self.port} failed: {e}")
             if isinstance(e, ProtocolError) and "different device" in str(e):
                 raise
             raise LinkLost(f"serial link to {self.port} lost {away:.2f} s ago; reconnect "

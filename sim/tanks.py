@@ -56,6 +56,8 @@ import math
 from dataclasses import dataclass, replace
 
 _sqrt = math.sqrt
+_EPS_S = 1e-9  # delay-line time resolution, s
+_RING = 1 << 16  # delay-line segments kept: a delay of up to 65 000 steps
 G_CM_S2 = 981.0
 SQRT_2G = math.sqrt(2.0 * G_CM_S2)
 TANK_HEIGHT_CM = 30.0
@@ -144,17 +146,24 @@ class CoupledTanks:
         self._s1, self._s2 = p.sat_v
         self._split = p.dist_split
         self._top2 = TANK_HEIGHT_CM + p.slot_offset_cm
-        # Delay line: a ring of (segment start time, flow) pairs, oldest first. A segment holds
-        # from its start time to the next one's; the pipe is initially full of the flow
-        # pumps_v[1] gives (as if it had run forever).
+        # Delay line: a ring of (segment start time, flow) pairs, oldest first, one segment
+        # per step; a segment holds from its start time to the next one's. The pipe is
+        # initially full of the flow pumps_v[1] gives (as if it had run forever). While dt
+        # stays constant the delayed flow is two ring reads with fixed weights (ZOH-exact
+        # fractional delay); otherwise the segments are walked by time.
         self._delay = float(p.pipe_delay_s)
-        n = 1024
+        n = _RING
         self._mask = n - 1
         q0 = p.pump_flow(1, pumps_v[1])
         self._rt = [-math.inf] * n
         self._ru = [q0] * n
         self._w = 1  # next write index; [0] holds the initial segment
-        self._r = 0  # oldest segment that may still be needed
+        self._r = 0  # oldest segment the time walk may still need
+        self._dt_fixed = -1.0  # the constant step the index path is set up for
+        self._same = 0  # steps taken with it (the index path needs n0 + 2 of them)
+        self._n0 = 0  # D = (n0 + frac) dt
+        self._frac = 0.0
+        self._need = 0
         self._levels = (0.0, 0.0, 0.0, 0.0)
         self._held: dict[int, float] = {}
         self._update_levels()
@@ -180,36 +189,25 @@ class CoupledTanks:
         ru = self._ru
         mask = self._mask
         w = self._w
-        if ru[(w - 1) & mask] != q2:  # a new segment only when the flow changes
-            rt[w] = t
-            ru[w] = q2
-            w = (w + 1) & mask
-            self._w = w
-            if w == self._r:  # ring full: drop the oldest segment (long past the delay)
-                self._r = (self._r + 1) & mask
-        a = t - self._delay
-        b = a + dt
-        r = self._r
-        last = (w - 1) & mask
-        while r != last and rt[(r + 1) & mask] <= a:
-            r = (r + 1) & mask
-        self._r = r
-        nxt = rt[(r + 1) & mask] if r != last else math.inf
-        if nxt >= b:
-            qd = ru[r]
-        else:  # the interval spans segment boundaries: exact average
-            acc = ru[r] * (nxt - a)
-            lo = nxt
-            i = (r + 1) & mask
-            while True:
-                hi = rt[(i + 1) & mask] if i != last else math.inf
-                if hi >= b:
-                    acc += ru[i] * (b - lo)
-                    break
-                acc += ru[i] * (hi - lo)
-                lo = hi
-                i = (i + 1) & mask
-            qd = acc / dt
+        rt[w] = t
+        ru[w] = q2
+        w = (w + 1) & mask
+        self._w = w
+        if w == self._r:  # ring full: drop the oldest segment (long past the delay)
+            self._r = (w + 1) & mask
+        if dt == self._dt_fixed:
+            same = self._same + 1
+            self._same = same
+        else:
+            same = self._set_fixed_dt(dt)
+        if same > self._need:  # the last n0 + 2 segments are all dt long: index arithmetic
+            n0 = self._n0
+            f = self._frac
+            qd = ru[(w - 1 - n0) & mask]
+            if f:
+                qd += f * (ru[(w - 2 - n0) & mask] - qd)
+        else:
+            qd = self._delayed_walk(t, dt, w)
         qin2 = qd + self._split * q1
         qin1 = q1 - self._split * q1
         # Tanks: explicit Euler, substepped only when dt is larger than a stable step.
@@ -265,6 +263,46 @@ class CoupledTanks:
         self.t = t + dt
         l2 = head2 - self._z2
         self._levels = (h1, l2 if l2 > 0.0 else 0.0, h3, h4)
+
+    # ------------------------------------------------------------------ delay line
+    def _set_fixed_dt(self, dt: float) -> int:
+        self._dt_fixed = dt
+        self._same = 0
+        steps = self._delay / dt
+        n0 = int(math.floor(steps + 1e-9))
+        frac = steps - n0
+        if frac < 1e-9:
+            frac = 0.0
+        self._n0, self._frac = n0, frac
+        self._need = n0 + 2 if n0 + 3 < _RING else 1 << 62  # longer than the ring: walk
+        return 0
+
+    def _delayed_walk(self, t: float, dt: float, w: int) -> float:
+        """Average of the delayed flow over [t - D, t - D + dt], walking segments by time."""
+        rt, ru, mask = self._rt, self._ru, self._mask
+        # Boundaries closer than _EPS_S count as equal (rounding of accumulated times).
+        a = t - self._delay + _EPS_S
+        b = a + dt - 2 * _EPS_S
+        r = self._r
+        last = (w - 1) & mask
+        while r != last and rt[(r + 1) & mask] <= a:
+            r = (r + 1) & mask
+        self._r = r
+        nxt = rt[(r + 1) & mask] if r != last else math.inf
+        if nxt >= b:
+            return ru[r]
+        acc = ru[r] * (nxt - a)  # the interval spans segment boundaries: exact average
+        lo = nxt
+        i = (r + 1) & mask
+        while True:
+            hi = rt[(i + 1) & mask] if i != last else math.inf
+            if hi >= b:
+                acc += ru[i] * (b - lo)
+                break
+            acc += ru[i] * (hi - lo)
+            lo = hi
+            i = (i + 1) & mask
+        return acc / (b - a)
 
     # ------------------------------------------------------------------ helpers
     def hold(self, tank: int, level_cm: float | None) -> None:

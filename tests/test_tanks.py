@@ -159,3 +159,22 @@ def test_from_config_uses_the_plant_section():
     plant = CoupledTanks.from_config(cfg)
     assert plant.params.pipe_delay_s == 2.0
     assert plant.levels_cm() == pytest.approx((1.0, 12.0, 3.0, 4.0))
+
+
+def test_delay_line_with_a_varying_step_matches_a_constant_one():
+    # free-running devices step the plant by whatever time passed: the time walk of the delay
+    # line must give the same flow history as the fixed-step index path
+    def run(steps: list[float]) -> float:
+        p = CoupledTanks.at_steady_state((0.0, 1.75), TankParams(pipe_delay_s=1.0))
+        t = 0.0
+        for dt in steps:
+            p.step(dt, (0.0, 2.3 if t >= 0.4 - 1e-9 else 1.75))
+            t += dt
+        assert t == pytest.approx(6.0)
+        return p.levels_cm()[1]
+
+    fixed = run([0.1] * 60)
+    varying = run([0.07, 0.13] * 30)
+    y0 = CoupledTanks.at_steady_state((0.0, 1.75)).levels_cm()[1]
+    assert fixed - y0 > 0.5  # the step has come through the pipe
+    assert varying == pytest.approx(fixed, abs=2e-3)

@@ -37,6 +37,16 @@ def _log_times(block: np.ndarray, wall_col: int) -> list[int]:
     return np.where(ok, np.nan_to_num(wall), now).astype(np.int64).tolist()
 
 
+def flush_interval(flush_s: float) -> float:
+    """How often the open chunk is closed, for a promised loss bound of flush_s.
+
+    Early by 10 %: a row waits up to one loop turn in the ring, the chunk closes up to one
+    turn late, and this process may be descheduled for a while on a busy machine; the bound
+    is on the data, not on the timer.
+    """
+    return 0.9 * flush_s
+
+
 class McapOut:
     """The MCAP writer with the three rig channels."""
 
@@ -169,9 +179,7 @@ def run(spec: dict, cmd_fd: int) -> dict:
     wall_col, cycle_col = INDEX["wall_ns"], INDEX["cycle"]
     flush_s = float(spec.get("flush_s", 1.0))
     idle_s = min(0.005, flush_s / 20)
-    # close chunks a little early: a row waits up to one loop turn in the ring and the
-    # chunk closes up to one turn late, and the bound is on the data, not on the timer
-    flush_every = max(0.9 * flush_s, flush_s - 10 * idle_s)
+    flush_every = flush_interval(flush_s)
     last_flush = time.monotonic()
     closing = False
 

@@ -174,12 +174,12 @@ def _night_block(n: int, period: float, seed: int = 1):
 
 def bench_night(hours: float, flush_s: float = 1.0, rate_hz: float = 10.0,
                 message_index: bool = True) -> dict:
-    from rig.record_worker import McapOut
+    from rig.record_worker import McapOut, flush_interval
     from rig.sample import INDEX
 
     n = int(hours * 3600 * rate_hz)
     block = _night_block(n, 1.0 / rate_hz)
-    per_chunk = max(1, int(round(flush_s * rate_hz)))
+    per_chunk = max(1, math.ceil(flush_interval(flush_s) * rate_hz))  # as the worker does
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "night.mcap")
         out = McapOut({"path": path, "message_index": message_index})

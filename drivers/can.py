@@ -130,7 +130,9 @@ class CanDAQ(DAQ):
         c = cfg.daq.can
         return cls(interface=c.interface, channel=c.channel, bitrate=c.bitrate, node=c.node,
                    heartbeat_timeout_s=c.heartbeat_timeout_s, period_s=cfg.loop.period_s,
-                   auto_clear=c.auto_clear)
+                   auto_clear=c.auto_clear,
+                   bus_kwargs=({"sleep_after_open": c.slcan_open_wait_s}
+                               if c.interface == "slcan" else None))
 
     # ------------------------------------------------------------------ lifecycle
     def _where(self) -> str:

@@ -66,6 +66,10 @@ class CanConfig:
     auto_clear: str = _f("never", "clear a latched WDT_TRIPPED by itself: never, found at open, "
                          "or also after a reconnect (ESTOP never)",
                          choices=("never", "open", "reconnect"))
+    slcan_open_wait_s: float = _f(2.0, "slcan only: wait after opening the serial port "
+                                  "(python-can's sleep_after_open; adapters that reset when "
+                                  "the port opens need about 2 s, emulated ones none)",
+                                  lo=0.0, hi=10.0)
 
 
 @dataclass(frozen=True)

@@ -217,9 +217,10 @@ def test_start_can_device_slcan_free_running_tanks():
     with start_can_device(board, transport="slcan", node=2) as dev:
         assert dev.interface == "slcan" and dev.channel.startswith("/dev/")
         assert dev.connect_args()[-2:] == ["--node", "2"]
-        cfg = config.override(config.Config(), {**dev.connect_options(), "loop.period_s": 0.02})
+        cfg = config.override(config.Config(), {**dev.connect_options(), "loop.period_s": 0.02,
+                                                "daq.can.slcan_open_wait_s": 0})
         daq = CanDAQ.from_config(cfg)
-        daq.bus_kwargs = SLCAN
+        assert daq.bus_kwargs == SLCAN
         with daq:
             t_host = time.monotonic()
             first = daq.exchange((0, 4095))

@@ -190,12 +190,16 @@ class ControlLoop:
             trip, reason, k_done, missed_total = self._periods(policy, n_total, experiment,
                                                                data)
         except BaseException as e:  # noqa: BLE001 - whatever happens, leave the rig safe
-            reason = ("interrupted" if isinstance(e, KeyboardInterrupt)
-                      else f"error: {type(e).__name__}: {e}")
-            self._event("error", reason, NAN)
-            self._safe_stop()
-            if not isinstance(e, Exception | KeyboardInterrupt):
-                raise
+            k_done = self._n_rows
+            if isinstance(e, KeyboardInterrupt):  # an operator's stop, not a fault
+                reason = "interrupted"
+                self._zero_outputs()
+            else:
+                reason = f"error: {type(e).__name__}: {e}"
+                self._event("error", reason, NAN)
+                self._safe_stop()
+                if not isinstance(e, Exception):
+                    raise
         finally:
             if self.realtime is not None:
                 self.realtime.restore()
@@ -204,6 +208,7 @@ class ControlLoop:
             reason = f"trip: {trip.message}"
         elif self.zero_on_exit or reason != "duration" and reason != "done":
             self._zero_outputs()
+        self._drain_link_events(NAN)
         arr = data[: self._n_rows]
         columns = {name: arr[:, i].copy() for i, name in enumerate(SAMPLE_FIELDS)}
         n_rows = arr.shape[0]
@@ -249,7 +254,7 @@ class ControlLoop:
         step = policy.step
         progress = self.progress
         prog_every = max(1, int(round(1.0 / h)))
-        next_prog = prog_every if progress is not None else n_total + 1
+        next_prog = prog_every  # about once a second: progress, and the DAQ's link events
         started = policy_started = False
         missed_total = 0
         missed = 0
@@ -344,7 +349,9 @@ class ControlLoop:
                 return None, self._stop, k, missed_total
             if k >= next_prog:
                 next_prog = k + prog_every
-                progress(t_s)
+                self._drain_link_events(t_s)
+                if progress is not None:
+                    progress(t_s)
             deadline = t0 + k * h
         self._cycle = cycle0 + k
         return None, "duration", min(k, n_total), missed_total
@@ -385,6 +392,16 @@ class ControlLoop:
             self.daq.exchange(tuple(self._ao))
         except Exception as e:  # noqa: BLE001 - the device watchdog is the backstop
             self._event("zero_failed", f"zeroing the outputs failed: {e}", NAN)
+
+    def _drain_link_events(self, t_s: float) -> None:
+        """The DAQ's own anomaly reports (retries, reconnects...) into this run's events."""
+        try:
+            events = self.daq.poll_events()
+        except Exception:  # noqa: BLE001 - observability must not stop the loop
+            return
+        for ev in events:
+            data = {k: v for k, v in ev.data.items() if k not in ("kind", "message", "t_s")}
+            self._event(f"link:{ev.kind}", ev.message, t_s, **data)
 
     def _event(self, kind: str, message: str, t_s: float, **data: Any) -> None:
         ev = {"kind": kind, "message": message, "t_s": t_s, **data}

@@ -23,8 +23,20 @@ MCAP metadata: "rig.config" (the resolved config as TOML), "rig.software" (versi
 "rig.device" (the DAQ's description), "rig.run" (name, fields, period), and at a clean
 close "rig.summary" (counts, dropped rows). The config file is attached ("config.toml").
 
-A chunk is closed at least every cfg.record.flush_s seconds, so if the process is killed
-the file is readable up to at most that long before (rig.reader.load reads such files).
+A chunk is closed at least every cfg.record.flush_s seconds, so if the recorder process is
+killed the file is readable up to at most that long before (rig.reader.load reads such
+files; `rerun mcap convert` needs --recover for them). If the control process dies instead,
+the recorder process sees its stdin close, drains the ring and finishes the file properly.
+
+Costs on the caller's side: start() about 0.3 s (it returns once the recorder process has
+attached the ring and opened the file, and raises RigError if it cannot); push() about 1 us
+(`rig bench record`); event() and ift_iteration() some 10-20 us (JSON onto a non-blocking
+pipe; thread-safe). Several recordings in one session directory: give them names that sort
+in time order ("tune", "tune_resume1"...); rig.reader orders samples by log time anyway.
+
+Live view (live=True or live_url): the recorder process streams rows decimated to
+cfg.record.live_rate_hz to a Rerun viewer (spawned, or at live_url) with rig.blueprint's
+layout; see rig.live. Nothing of it runs in the caller's process.
 """
 
 from __future__ import annotations
@@ -38,7 +50,9 @@ import platform
 import select
 import subprocess
 import sys
+import threading
 import time
+import weakref
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -85,6 +99,7 @@ class Recorder:
         self._pending = bytearray()
         self._events_dropped = 0
         self._closed = False
+        self._lock = threading.Lock()  # event() may come from the loop and the sequencer
         self.summary: dict = {}
 
     # ------------------------------------------------------------------ life cycle
@@ -142,6 +157,9 @@ class Recorder:
         fl = fcntl.fcntl(self._fd, fcntl.F_GETFL)
         fcntl.fcntl(self._fd, fcntl.F_SETFL, fl | os.O_NONBLOCK)
         self.push = self._ring.push  # the hot path: no extra Python frame per call
+        # never closed (an exception, a forgotten close): end of stdin makes the recorder
+        # process finish the file on its own; the segment is released with this object
+        weakref.finalize(self, _abandon, self._proc, self._ring)
         return self
 
     def _await_ready(self, timeout: float = 60.0) -> None:
@@ -230,11 +248,12 @@ class Recorder:
             self._events_dropped += 1
             return
         line = json.dumps(msg, default=_jsonable).encode() + b"\n"
-        if len(self._pending) + len(line) > _MAX_PENDING:
-            self._events_dropped += 1
-            return
-        self._pending += line
-        self._drain_pending()
+        with self._lock:
+            if len(self._pending) + len(line) > _MAX_PENDING:
+                self._events_dropped += 1
+                return
+            self._pending += line
+            self._drain_pending()
 
     def _drain_pending(self) -> None:
         while self._pending:
@@ -284,6 +303,13 @@ class Recorder:
             self.summary["pushed"] = ring.written
             ring.close()
         return self.summary
+
+
+def _abandon(proc: subprocess.Popen, ring: SampleRing) -> None:
+    with contextlib.suppress(Exception):
+        if proc.stdin is not None:
+            proc.stdin.close()
+    ring.close()
 
 
 def _jsonable(o: Any) -> Any:

@@ -30,7 +30,7 @@ the recorder process sees its stdin close, drains the ring and finishes the file
 
 Costs on the caller's side: start() about 0.3 s (it returns once the recorder process has
 attached the ring and opened the file, and raises RigError if it cannot); push() about 1 us
-(`rig bench record`); event() and ift_iteration() some 10-20 us (JSON onto a non-blocking
+(`rig bench record`); event() and ift_iteration() some 5-25 us (JSON onto a non-blocking
 pipe; thread-safe). Several recordings in one session directory: give them names that sort
 in time order ("tune", "tune_resume1"...); rig.reader orders samples by log time anyway.
 

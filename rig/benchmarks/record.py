@@ -6,8 +6,8 @@ Three figures:
               writing the row through a numpy view of the same ring slot;
   throughput  samples per second the recorder process turns into MCAP messages, sustained
               over --rows rows pushed as fast as the control side can (ring never full);
-  night       bytes per sample of a --hours long, 10 Hz recording with the chunk closed every
-              second (cfg.record.flush_s = 1), written by the recorder's own MCAP code from
+  night       bytes per sample of a --hours long, 10 Hz recording with cfg.record.flush_s = 1
+              (a chunk closed every 0.9 s, as the recorder process does), written by the recorder's own MCAP code from
               synthetic but rig-like signals (quantised levels, piecewise-constant pumps,
               noisy timing fields).
 """
@@ -75,6 +75,11 @@ def bench_push(cfg, n: int = 100_000) -> dict:
             a = clock()
             push(rows[i % 1000])
             each.append(clock() - a)
+        # events are rare (plan steps, faults); their cost, for the record
+        t = time.perf_counter_ns()
+        for i in range(1000):
+            rec.event("step", f"plan step {i}", i * 0.1, step=i, u_v=2.35)
+        event_us = (time.perf_counter_ns() - t) / 1000 / 1000.0
         rec.close()
         dropped = rec.dropped()
     # in isolation (no consumer, ring large enough), best of 5 interleaved repetitions: the
@@ -104,7 +109,7 @@ def bench_push(cfg, n: int = 100_000) -> dict:
     return {"push_mean_us": mean_us, **{f"push_{k}": v for k, v in _percentiles(each).items()},
             "alone_push_us": best["push"], "alone_slot_pack_into_us": best["pack_into"],
             "alone_slot_numpy_view_us": best["numpy"],
-            "pushes": n + 20_000, "dropped": dropped}
+            "pushes": n + 20_000, "dropped": dropped, "event_mean_us": event_us}
 
 
 def bench_throughput(cfg, rows: int) -> dict:
@@ -191,6 +196,7 @@ def bench_night(hours: float, flush_s: float = 1.0, rate_hz: float = 10.0,
         dt = time.perf_counter() - t
         size = os.path.getsize(path)
     return {"hours": hours, "rate_hz": rate_hz, "flush_s": flush_s, "samples": n,
+            "chunk_s": per_chunk / rate_hz,
             "message_index": message_index, "bytes": size, "bytes_per_sample": size / n,
             "mb_per_10h": size / n * 36_000 * rate_hz / 1e6, "write_s": dt}
 
@@ -212,11 +218,13 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         f"p99.9 {push['push_p99_9_us']:.2f}, max {push['push_max_us']:.1f} us, timer included); "
         f"alone: push {push['alone_push_us']:.2f} us, of which slot copy by "
         f"struct.pack_into {push['alone_slot_pack_into_us']:.2f} us "
-        f"(numpy-view alternative {push['alone_slot_numpy_view_us']:.2f} us)",
+        f"(numpy-view alternative {push['alone_slot_numpy_view_us']:.2f} us); "
+        f"event() {push['event_mean_us']:.1f} us",
         f"  recorder process: {thr['samples_per_s']:,.0f} samples/s sustained "
         f"({thr['rows']} rows, {thr['samples_in_file']} in the file, "
         f"{thr['dropped']} dropped)",
-        f"  night at {night['rate_hz']:g} Hz, chunk every {night['flush_s']:g} s: "
+        f"  night at {night['rate_hz']:g} Hz, flush_s = {night['flush_s']:g} s "
+        f"(a chunk every {night['chunk_s']:.2g} s): "
         f"{night['bytes_per_sample']:.1f} bytes/sample, "
         f"{night['mb_per_10h']:.1f} MB per 10 h "
         f"(without MCAP message indexes: {night_noidx['bytes_per_sample']:.1f} bytes/sample)",

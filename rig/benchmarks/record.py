@@ -8,8 +8,8 @@ Three figures:
               over --rows rows pushed as fast as the control side can (ring never full);
   night       bytes per sample of a --hours long, 10 Hz recording with cfg.record.flush_s = 1
               (a chunk closed every 0.9 s, as the recorder process does), written by the
-              recorder's own MCAP code from synthetic but rig-like signals (quantised levels, piecewise-constant pumps,
-              noisy timing fields).
+              recorder's own MCAP code from synthetic but rig-like signals (quantised
+              levels, piecewise-constant pumps, noisy timing fields).
 """
 
 from __future__ import annotations

@@ -235,3 +235,28 @@ def test_live_stream_reaches_a_viewer_and_survives_it_going_away(tmp_path):
     assert sample_rows_in_rrd(live) == expected == 60
     assert sum(len(c) for _, c in chunks_with(live, "/ift/iteration",
                                                "rig.IftIteration:message")) == 1
+
+
+def test_review_of_a_recording_cut_short_shows_what_was_saved(tmp_path, capsys):
+    """A file whose end is missing (crash): review reads it up to its last complete chunk."""
+    from rig.reader import load
+
+    cfg = override(Config(), {"record.flush_s": 0.05})
+    block = rows(400)
+    with Recorder.start(tmp_path / "s", "run", cfg=cfg) as rec:
+        for r in block.tolist():
+            rec.push(r)
+            time.sleep(0.002)  # 0.8 s: some fifteen chunks
+    whole = (tmp_path / "s" / "run.mcap").read_bytes()
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    (cut / "run.mcap").write_bytes(whole[: int(len(whole) * 0.7)])
+    run = load(cut)
+    n = len(run.samples)
+    assert run.truncated and 0 < n < 400
+    assert np.array_equal(run.samples.block, block[:n], equal_nan=True)
+    out = tmp_path / "cut.rrd"
+    assert main(["review", str(cut), "--save", str(out), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["samples"] == n and result["truncated"]
+    assert sample_rows_in_rrd(out) == n

@@ -150,3 +150,27 @@ def test_lockstep_with_watchdog_uses_the_locked_path():
     time.sleep(0.06)
     assert daq.exchange((0, 100)).status & Status.WDT_TRIPPED
     daq.close()
+
+
+def test_identification_step_through_the_noisy_sim_backend():
+    # the open-loop step as `rig identify` runs it: counts, noise, quantisation, calibration
+    from rig.identify import fit_step
+
+    cfg = Config()
+    op = cfg.operating_point
+    cal = Calibration.from_config(cfg.calibration)
+    plant = CoupledTanks.at_steady_state((0.0, op.u0_v))
+    t, u, y = [], [], []
+    with SimDAQ(plant, period_s=cfg.loop.period_s, noise_cm=cfg.plant.noise_cm) as daq:
+        for k in range(9000):
+            v = op.u0_v if k < 100 else op.u0_v + op.step_v
+            raw = daq.exchange(cal.pump_counts((0.0, v)))
+            t.append(raw.t_device_s)
+            u.append(cal.pump_volts(raw.ao_applied)[1])
+            y.append(cal.levels_cm(raw.ai)[1])
+    fit = fit_step(t, u, y)
+    k, tc, tau = fit.k, fit.T, fit.tau
+    assert k == pytest.approx(19.2, rel=0.04)
+    assert tc == pytest.approx(88.2, rel=0.06)
+    assert tau == pytest.approx(1.75, abs=0.4)
+    assert fit.noise_std == pytest.approx(0.05, rel=0.25)

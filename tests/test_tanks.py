@@ -178,3 +178,24 @@ def test_delay_line_with_a_varying_step_matches_a_constant_one():
     y0 = CoupledTanks.at_steady_state((0.0, 1.75)).levels_cm()[1]
     assert fixed - y0 > 0.5  # the step has come through the pipe
     assert varying == pytest.approx(fixed, abs=2e-3)
+
+
+def test_the_projects_identification_sees_the_same_models():
+    # rig.identify.fit_step (ZOH-discrete FOPDT, least squares) on the plant's step records
+    from rig.identify import fit_step
+
+    def record(u1: float, u2: float):
+        plant = CoupledTanks.at_steady_state((0.0, u1))
+        n = 9000
+        u = np.where(np.arange(n) * H < 10.0, u1, u2)
+        y = np.empty(n)
+        for k in range(n):
+            y[k] = plant.levels_cm()[1]
+            plant.step(H, (0.0, float(u[k])))
+        return np.arange(n) * H, u, y
+
+    small = fit_step(*record(1.75, 1.752))
+    assert (small.k, small.T, small.tau) == pytest.approx((21.5, 103.0, 1.0), rel=0.01)
+    large = fit_step(*record(1.75, 2.35))
+    assert (large.k, large.T) == pytest.approx((19.2, 88.2), rel=0.03)
+    assert large.tau == pytest.approx(1.75, abs=0.3)

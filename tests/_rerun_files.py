@@ -31,6 +31,8 @@ def convert(mcap: Path, out: Path, *, recover: bool = False) -> Path:
         cmd.append("--recover")
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
+    if not recover:  # convert exits 0 even when it could not read the file: look at the log
+        assert "ERROR" not in p.stderr and "ERROR" not in p.stdout, p.stderr
     return out
 
 

@@ -194,6 +194,7 @@ def _wait_for_port(port: int, timeout: float = 20.0) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the interrupted client's file
 def test_live_stream_reaches_a_viewer_and_survives_it_going_away(tmp_path):
     port = _free_port()
     url = f"rerun+http://127.0.0.1:{port}/proxy"

@@ -6,7 +6,8 @@ stream) happens here, on the other core, so it cannot take the control thread's 
 
 Protocol on stdin: one JSON line with the spec, then JSON lines {"op": "event"|"ift"|"close",
 ...}. End of stdin (the parent died or closed the pipe) ends the recording cleanly: the ring
-is drained and the file finished. On exit one JSON line with counts goes to stdout.
+is drained and the file finished. On stdout: {"ready": true} once the ring is attached and
+the file open, then the counts once the file is finished (or {"error": ...}).
 
 Crash bound: the open chunk is closed (and the file fsynced) at least every flush_s seconds,
 so a SIGKILL of this process loses at most the last flush_s of data; what precedes is in

@@ -18,6 +18,7 @@ no fence, so on weakly ordered CPUs (ARM) a row could in principle be read half-
 
 from __future__ import annotations
 
+import contextlib
 import struct
 from multiprocessing import shared_memory
 
@@ -98,10 +99,8 @@ class SampleRing:
         self._buf.release()
         self._buf = None
         self._shm.close()
-        try:
+        with contextlib.suppress(FileNotFoundError):
             self._shm.unlink()
-        except FileNotFoundError:
-            pass
         self._shm = None
 
 

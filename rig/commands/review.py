@@ -85,7 +85,8 @@ def write_review(run_path: str | Path, save: str | Path | None) -> dict:
     rec.flush()
     if save is not None:
         rec.disconnect()
-    return {"run": str(path), "files": [str(f) for f in files], "saved": str(save) if save else None,
+    return {"run": str(path), "files": [str(f) for f in files],
+            "saved": str(save) if save else None,
             "application_id": blueprint.APPLICATION_ID, "samples": len(run.samples),
             "events": len(run.events), "ift_iterations": len(run.ift),
             "truncated": [str(f) for f in run.truncated]}

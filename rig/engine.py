@@ -61,6 +61,8 @@ class Experiment:
     settle_timeout_s: float = 0.0
     label: str = ""
     must_finish: bool = False  # the experiment policy must end with done (e.g. "settled")
+    seed_key: str = ""  # noise seed from (session seed, seed_key or key): experiments compared
+    # with each other (the two designs of an evaluation) can share one noise sequence
 
 
 @dataclass(frozen=True)
@@ -130,6 +132,12 @@ class RunOutcome:
     t_end_s: float = 0.0
     events: list[dict] = field(default_factory=list)
     timing: dict = field(default_factory=dict)
+    t_fault_s: float = math.nan  # experiment time of the fault (trip), when there was one
+
+    @property
+    def t_s(self) -> float:
+        """When the run ended: at its fault, else after its last period."""
+        return self.t_fault_s if math.isfinite(self.t_fault_s) else self.t_end_s
 
 
 class Runner(Protocol):
@@ -323,7 +331,7 @@ class Engine:
             columns = self.store.load_columns(done["file"])
             return ExperimentResult(exp.key, columns, done.get("info", {}), done, replayed=True)
 
-        seed = experiment_seed(self.state.seed, exp.key)
+        seed = experiment_seed(self.state.seed, exp.seed_key or exp.key)
         last_reason = ""
         attempts = self.retries + 1
         for attempt in range(1, attempts + 1):
@@ -367,7 +375,7 @@ class Engine:
         self.event("retry" if left else "retries_exhausted",
                    f"{exp.key}: transient fault ({out.reason}); "
                    + (f"retrying ({left} left)" if left else "no retries left"),
-                   step=exp.key, attempt=attempt, t_s=out.t_end_s)
+                   step=exp.key, attempt=attempt, t_s=out.t_s)
         self.store.save(self.state)
         if left:
             self.runner.recover()
@@ -386,10 +394,10 @@ class Engine:
             self.event(ev.get("kind", "event"), ev.get("message", ""), step=name,
                        **{k: v for k, v in ev.items() if k not in ("kind", "message", "step")})
         if out.interrupted:
-            raise SessionEnded("interrupted", f"{name}: interrupted at t = {out.t_end_s:.1f} s "
+            raise SessionEnded("interrupted", f"{name}: interrupted at t = {out.t_s:.1f} s "
                                "(the rig is safe; resume with rig tune --resume)")
         if out.fault == "hard":
-            raise SessionEnded("failed", f"{name}: {out.reason} at t = {out.t_end_s:.1f} s")
+            raise SessionEnded("failed", f"{name}: {out.reason} at t = {out.t_s:.1f} s")
         return out
 
 
@@ -464,7 +472,8 @@ class LoopRunner:
     """
 
     def __init__(self, cfg: Any, daq: Any, *, sink: Any, virtual: bool,
-                 progress: ProgressDisplay, hook: Callable[[list[float]], None] | None = None):
+                 progress: ProgressDisplay, hook: Callable[[list[float]], None] | None = None,
+                 reseed: Callable[[int], Any] | None = None):
         from drivers.calibration import Calibration
         from rig.clock import VirtualClock, WallClock
         from rig.loop import ControlLoop
@@ -476,11 +485,14 @@ class LoopRunner:
                                 clock=clock, sink=_Tap(sink, progress, hook),
                                 zero_on_exit=False)
         self._stopped = False
+        # how to restart the sensor noise (a simulated device served from this process can
+        # pass its board's); default: the sim backend's board, else nothing
+        self.reseed = reseed or (lambda seed: reseed_noise(daq, seed))
 
     def run(self, policy: Policy, duration_s: float, *, experiment: int, name: str,
             seed: int | None) -> RunOutcome:
         if seed is not None:
-            reseed_noise(self.daq, seed)
+            self.reseed(seed)
         res = self.loop.run(policy, duration_s=duration_s, experiment=experiment)
         fault, interrupted = classify(res)
         t = res.columns["t_s"]
@@ -488,7 +500,8 @@ class LoopRunner:
         return RunOutcome(completed=res.completed, done=res.reason == "done",
                           reason=res.reason, columns=res.columns, fault=fault,
                           interrupted=interrupted, n_periods=res.n_periods, t_end_s=t_end,
-                          events=res.events, timing=res.timing)
+                          events=res.events, timing=res.timing,
+                          t_fault_s=float(res.trip["t_s"]) if res.trip else math.nan)
 
     def recover(self) -> None:
         from drivers.base import DAQError
@@ -516,7 +529,7 @@ class LoopRunner:
 def reseed_noise(daq: Any, seed: int) -> bool:
     """Restart a simulated board's sensor noise from seed. False when the DAQ has no
     simulated board in this process (hardware, or a device served elsewhere)."""
-    board = getattr(daq, "board", None)
+    board = getattr(daq, "board", daq if hasattr(daq, "faults") else None)
     if board is None:
         return False
     reseed = getattr(board, "reseed", None)

@@ -415,7 +415,8 @@ def evaluate(rig: Rig, u0: float, design: MudeDesign, name: str, *,
 
     res = yield Experiment(f"evaluate/{name}", build, duration_s=PROFILE["t_end"] + rig.h,
                            settle_timeout_s=op.settle_timeout_s,
-                           label=f"Table 2 profile, {name} design", must_finish=True)
+                           label=f"Table 2 profile, {name} design", must_finish=True,
+                           seed_key="evaluate")  # both designs see the same sensor noise
     c = res.columns
     return {"iae": iae(c["t_s"], c["setpoint_cm"], rig.level(res), rig.h), "key": res.key}
 

@@ -303,8 +303,9 @@ def markdown(result: dict, files: dict[str, str]) -> str:
         L.append("| when (UTC) | step | t, s | kind | what |")
         L.append("|---|---|---|---|---|")
         for e in evs:
+            kind = e.get("kind", "") + (f" ({e['rule']})" if e.get("rule") else "")
             L.append(f"| {e.get('utc', '')} | {e.get('step', '')} | {_f(e.get('t_s'), '.1f')} "
-                     f"| {e.get('kind', '')} | {str(e.get('message', '')).replace('|', '/')} |")
+                     f"| {kind} | {str(e.get('message', '')).replace('|', '/')} |")
     else:
         L.append("None.")
     L.append("")

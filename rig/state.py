@@ -96,6 +96,7 @@ class StateStore:
         if not state.started_utc:
             state.started_utc = _utc()
         state.updated_utc = _utc()
+        self.dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(self.path, state.as_dict())
 
     def save_columns(self, key: str, columns: dict[str, np.ndarray]) -> str:

@@ -51,12 +51,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run_session(cfg: Any, session_dir: str | Path, *, resume: bool = False,
                 virtual: bool = True, iterations: int | None = None,
                 progress_stream: Any = sys.stderr, daq: Any = None, hook: Any = None,
-                config_text: str | None = None) -> dict:
+                reseed: Any = None, config_text: str | None = None,
+                command: str = "tune") -> dict:
     """Run (or resume) a tuning session in session_dir; returns the result dict.
 
     daq: an unopened DAQ to use instead of the config's (tests inject faults through a
     SimDAQ's board); hook(row): called with every sample row (fault injection at a given
-    time). Raises RigError / DAQError for what the user must fix before anything runs.
+    time); reseed(seed): restarts the sensor noise of a simulated device served from this
+    process (default: the sim backend's board). Raises RigError / DAQError for what the user
+    must fix before anything runs. command "identify" runs the identification plan alone
+    and returns the state (the caller reports).
     """
     from drivers.base import daq_from_config
     from rig import plans, report
@@ -70,7 +74,7 @@ def run_session(cfg: Any, session_dir: str | Path, *, resume: bool = False,
     if resume:
         state = store.load()
         if state.status == "completed":
-            return report.write(d, cfg, state)
+            return report.write(d, cfg, state) if command == "tune" else {"state": state}
         state.resumes += 1
         n = int(state.values.get("iterations", cfg.tuning.iterations))
     else:
@@ -87,12 +91,14 @@ def run_session(cfg: Any, session_dir: str | Path, *, resume: bool = False,
         daq = daq_from_config(cfg, realtime=not virtual)
     info = daq.open()
     progress = ProgressDisplay(progress_stream)
-    name = "tune" if not resume else f"tune_resume{state.resumes}"
+    name = command if not resume else f"{command}_resume{state.resumes}"
+    plan = plans.tune(cfg, n) if command == "tune" else plans.identify(plans.Rig.from_config(cfg))
     rec = None
     try:
         rec = Recorder.start(d, name, cfg=cfg, device=info, live=cfg.record.live,
                              live_url=cfg.record.live_url, config_text=config_text)
-        runner = LoopRunner(cfg, daq, sink=rec, virtual=virtual, progress=progress, hook=hook)
+        runner = LoopRunner(cfg, daq, sink=rec, virtual=virtual, progress=progress, hook=hook,
+                            reseed=reseed)
 
         def on_event(ev: dict) -> None:
             data = {k: v for k, v in ev.items() if k not in ("kind", "message", "t_s")}
@@ -102,14 +108,15 @@ def run_session(cfg: Any, session_dir: str | Path, *, resume: bool = False,
         engine = Engine(runner, store, state, retries=cfg.tuning.retries, progress=progress,
                         on_event=on_event)
         engine.on_save = lambda key, value: _record_save(rec, key, value)
-        rec.event("session", f"rig tune {'resumed' if resume else 'started'}: {n} IFT "
-                  "iterations", 0.0, resumes=state.resumes)
+        rec.event("session", f"rig {command} {'resumed' if resume else 'started'}", 0.0,
+                  resumes=state.resumes, iterations=n)
         try:
-            engine.run(plans.tune(cfg, n))
+            engine.run(plan)
         except SessionEnded:
             pass  # its status and reason are in the state; the report tells them
         except Exception:
-            report.write(d, cfg, state)  # an internal error: still say how far it got
+            if command == "tune":
+                report.write(d, cfg, state)  # an internal error: still say how far it got
             raise
     finally:
         try:
@@ -121,6 +128,8 @@ def run_session(cfg: Any, session_dir: str | Path, *, resume: bool = False,
         finally:
             daq.close()
             store.save(state)
+    if command != "tune":
+        return {"state": state}
     return report.write(d, cfg, state)
 
 

@@ -1,0 +1,149 @@
+"""rig tune on the simulated rig: the whole session, faults mid-experiment, other backends.
+
+Everything here is real: the control loop, the supervisor, the sim backend's board and
+plant, the recorder process writing MCAP, the IFT engine, the design, the report. Short
+sessions (fewer iterations, shorter experiments) where the property allows.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from drivers.base import Status
+from drivers.sim import SimDAQ
+from rig import config
+from rig.commands.tune import run_session
+from rig.sample import INDEX
+
+SHORT = {"tuning.iterations": 1, "tuning.experiment_s": 120.0, "tuning.settle_s": 60.0}
+
+
+def short_cfg(**extra):
+    return config.override(config.Config(), {**SHORT, **extra})
+
+
+class InjectAt:
+    """Sample hook: calls inject() once, at experiment index `index`, in its experiment
+    phase (the second run with that index; the first is its settle phase), at t >= t_s."""
+
+    def __init__(self, index: int, t_s: float, inject):
+        self.index, self.t_s, self.inject = index, t_s, inject
+        self.runs = 0
+        self.done = False
+        self.when = None
+
+    def __call__(self, row):
+        if self.done or row[INDEX["experiment"]] != self.index:
+            return
+        if row[INDEX["t_s"]] == 0.0:
+            self.runs += 1
+        if self.runs == 2 and row[INDEX["t_s"]] >= self.t_s:
+            self.inject()
+            self.done = True
+            self.when = row[INDEX["t_s"]]
+
+
+@pytest.mark.parametrize("fault", ["float_switch", "sensor_failure"])
+def test_fault_mid_experiment_ends_session_safe_and_reported(tmp_path, fault):
+    cfg = short_cfg()
+    daq = SimDAQ.from_config(cfg)
+    board = daq.board
+
+    def inject():
+        if fault == "float_switch":
+            board.faults.float_switch = True
+        else:
+            board.faults.open_wire.add(cfg.channels.cv_tank - 1)
+
+    hook = InjectAt(index=3, t_s=50.0, inject=inject)  # ift/i01/e2 (after e1, e1b)
+    d = tmp_path / "s"
+    d.mkdir()
+    (d / "config.toml").write_text(config.dumps(cfg))
+    res = run_session(cfg, d, daq=daq, hook=hook, progress_stream=None)
+    assert hook.done and hook.when == pytest.approx(50.0)
+
+    # the session ended in the safe state: outputs 0, ESTOP latched by the supervisor
+    assert res["completed"] is False and res["status"] == "failed"
+    assert board.applied == [0, 0]
+    assert board.latched & Status.ESTOP
+    rule = "float_switch" if fault == "float_switch" else "adc_fault"
+    word = "HIGH_LEVEL" if fault == "float_switch" else "ADC_FAULT"
+    # what happened and when, in the result, result.json and the report
+    assert "ift/i01/e2" in res["reason"] and word in res["reason"]
+    assert "t = 50.1 s" in res["reason"]  # the period after the injection
+    trips = [e for e in res["events"] if e["kind"] == "trip"]
+    assert len(trips) == 1 and trips[0]["rule"] == rule
+    assert trips[0]["step"] == "ift/i01/e2" and trips[0]["t_s"] == pytest.approx(50.1)
+    on_disk = json.loads((d / "result.json").read_text())
+    assert on_disk["reason"] == res["reason"] and on_disk["completed"] is False
+    report = (d / "report.md").read_text()
+    assert "Not completed" in report and res["reason"] in report and rule in report
+    # what was done before the fault is kept: identification and two experiments
+    state = json.loads((d / "state.json").read_text())
+    assert list(state["completed"]) == ["identify/step", "ift/i01/e1", "ift/i01/e1b"]
+    assert res["identified"]["k"] > 0
+    # no retries for a hard fault
+    assert not [e for e in res["events"] if e["kind"] == "retry"]
+
+
+def test_identify_command(tmp_path):
+    """rig identify: the identification plan alone (reach y0, step, fit)."""
+    out = subprocess.run([sys.executable, "-m", "rig.cli", "identify", "--json", "--out",
+                          str(tmp_path / "id")], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    # the sim's documented large-step fit: about 19.4 cm/V, 88 s, 1.8 s (+ one period h)
+    assert r["k"] == pytest.approx(19.4, rel=0.05)
+    assert r["T"] == pytest.approx(88.0, rel=0.08)
+    assert 1.5 < r["tau"] < 2.2
+    assert r["u0"] == pytest.approx(1.75, abs=0.03)  # holds y0 = 14 cm on the sim
+    assert (tmp_path / "id" / "identify.png").is_file()
+
+
+@pytest.mark.slow
+def test_rig_tune_defaults_tunes_and_the_tuned_design_is_better(tmp_path):
+    """The README's main command, unattended, with the default config."""
+    out = subprocess.run([sys.executable, "-m", "rig.cli", "tune", "--json", "--quiet",
+                          "--out", str(tmp_path / "t")], capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    assert r["completed"] is True
+    assert len(r["theta"]) == 11  # the identified model and 10 iterations
+    o, t = r["designs"]["original"], r["designs"]["tuned"]
+    for w in ("sp1", "ld", "sp2"):
+        assert t["iae"][w] < o["iae"][w], (w, o["iae"], t["iae"])
+    # IFT moved the model towards the plant's small-signal model around y0 (documented
+    # in sim/tanks.py: 21.5 cm/V, 103 s, 1.0 s + one period): the delay above all
+    assert r["theta_final"][2] < r["identified"]["tau"] - 0.4
+    assert r["theta_final"][0] > r["identified"]["k"] * 0.95
+    d = tmp_path / "t"
+    for f in ("report.md", "result.json", "controller.toml", "theta.png", "table2.png",
+              "identify.png", "tune.mcap"):
+        assert (d / f).is_file(), f
+    # controller.toml is what rig run loads
+    from rig import controller_file
+
+    cf = controller_file.load(d / "controller.toml")
+    assert cf.design.beta == pytest.approx(t["beta"]) and cf.design.tau == pytest.approx(
+        r["theta_final"][2])
+
+
+def test_evaluation_profile_and_iae_windows():
+    from rig.plans import IAE_WINDOWS, iae
+
+    h = 0.1
+    t = np.arange(9001) * h
+    c = np.where((t >= 100) & (t < 700), 17.0, 14.0)
+    y = np.full_like(t, 14.0)
+    # y stays at 14: the error is 3 cm for 100 <= t < 700
+    got = iae(t, c, y, h)
+    assert got["sp1"] == pytest.approx(3.0 * 2991 * h, rel=1e-9)  # samples 101.0..400.0
+    assert got["ld"] == pytest.approx(3.0 * 2990 * h, rel=1e-9)  # samples 401.0..699.9
+    assert got["sp2"] == pytest.approx(0.0)
+    assert IAE_WINDOWS == {"sp1": (101.0, 400.0), "ld": (401.0, 700.0), "sp2": (701.0, 900.0)}

@@ -34,20 +34,29 @@ the pump dead band u0 - (y0 + z) / (1.5 K) = 1.068 V. The slot offset z is the o
 parameter: the further its bottom lies below the sensor tap, the weaker the nonlinearity over
 the step. z = 8 cm (an 8 cm dead volume below the tap) makes the open-loop step
 1.75 V -> 2.35 V from steady state fit, by least squares, to K = 19.2 cm/V, T = 87 s,
-delay 1.9 s (the paper: 19.2, 88.2, 1.75), while a small step around y0 fits 21.45, 102.6, 1.03
-(z = 0 would give 18.3, 81.5, 2.15). tests/test_tanks.py measures both. The large step ends at
+delay 1.9 s (the paper: 19.2, 88.2, 1.75), while a small step around y0 fits 21.49, 102.9, 1.005
+(rig.identify.fit_step; a continuous-time scipy fit: 21.45, 102.6, 1.03). z = 0 would give
+18.3, 81.5, 2.15. tests/test_tanks.py measures both, and tests/test_sim_backend.py the large
+step through the noisy sim backend (19.2, 87, 1.9, noise 0.05 cm). The large step ends at
 25.5 cm, below the 27 cm safety limit and the 28 cm float switches. The lower tanks' orifices
 (0.11 cm^2) and the connecting pipe (0.3 cm^2) put tanks 3 and 4 at about 5 cm at the operating
 point and below 27 cm while tank 2 is, with or without the disturbance; tank 1's orifice
-(0.1 cm^2) keeps it low. Pump 1 (same pump model) at
-its default disturbance of 1.5 V adds 0.8 * 31.3 * (1.5 - 1.068) = 10.8 cm^3/s to tank 2: an
-input disturbance of 0.35 V on pump 2 (7.4 cm open-loop, well inside pump 2's range).
+(0.1 cm^2) keeps it low. Pump 1 (same pump model) at its default disturbance of 1.5 V adds
+0.8 * 31.3 * (1.5 - 1.068) = 10.8 cm^3/s to tank 2: an input disturbance of 0.35 V on pump 2
+(7.4 cm open-loop, well inside pump 2's range).
+Consequences worth knowing on the bench: a tank-2 reading of 0 cm may hide up to 8 cm of water
+(the dead volume), so filling an empty tank 2 takes a while before the level moves; the tanks
+start empty unless plant.initial_level_cm says otherwise (`CoupledTanks.at_steady_state` starts
+settled at given pump voltages).
 
 Speed: `step()` is on the virtual-time hot path (>= 100 000 periods per second for the whole
 loop), so it uses plain floats and local variables, allocates one tuple (the levels) per
-call, keeps the delay line as a preallocated ring buffer of floats, and integrates with one
-explicit Euler step per call unless dt exceeds `max_substep_s` (then it substeps). Low heads
-use a linear (laminar) law below `laminar_cm` so that empty tanks stay stable.
+call, keeps the delay line as a preallocated ring buffer of floats (one segment per step: with
+a constant step the delayed flow is two indexed reads with fixed weights, with a varying step
+the segments are walked by time), and integrates with one explicit Euler step per call unless
+dt exceeds `max_substep_s` (then it substeps). Low heads use a linear (laminar) law below
+`laminar_cm` so that empty tanks stay stable. `rig bench plant` prints the cost: about
+1.1-1.2 us per step() on the 2-core VM, the same with a new pump value every step.
 """
 
 from __future__ import annotations

@@ -43,7 +43,7 @@ step through the noisy sim backend (19.2, 87, 1.9, noise 0.05 cm). The large ste
 point and below 27 cm while tank 2 is, with or without the disturbance; tank 1's orifice
 (0.1 cm^2) keeps it low. Pump 1 (same pump model) at its default disturbance of 1.5 V adds
 0.8 * 31.3 * (1.5 - 1.068) = 10.8 cm^3/s to tank 2: an input disturbance of 0.35 V on pump 2
-(7.4 cm open-loop, well inside pump 2's range).
+(6.9 cm open-loop, well inside pump 2's range).
 Consequences worth knowing on the bench: a tank-2 reading of 0 cm may hide up to 8 cm of water
 (the dead volume), so filling an empty tank 2 takes a while before the level moves; the tanks
 start empty unless plant.initial_level_cm says otherwise (`CoupledTanks.at_steady_state` starts

@@ -261,3 +261,30 @@ def test_review_of_a_recording_cut_short_shows_what_was_saved(tmp_path, capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["samples"] == n and result["truncated"]
     assert sample_rows_in_rrd(out) == n
+
+
+def test_a_real_rig_run_converts_with_one_message_per_period(tmp_path, capsys):
+    """End to end with the control loop: `rig run` in virtual time on the simulated rig."""
+    from rig import controller_file
+    from rig.mude import MudeDesign
+    from rig.reader import load
+
+    design = MudeDesign(k=21.4984, T=102.8139, tau=1.1001, beta=43.9854, Tm=1.1001, lam=1.0,
+                        h=0.1)
+    ctl = controller_file.save(tmp_path / "controller.toml",
+                               controller_file.ControllerFile(design, 1.75, 14.0, {}))
+    rc = main(["run", "--controller", str(ctl), "--setpoint-profile", "0:14,50:15",
+               "--duration", "100", "--set", "plant.initial_level_cm=[0,14,0,0]",
+               "--out", str(tmp_path / "s"), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["completed"]
+    files = sorted((tmp_path / "s").glob("*.mcap"))
+    assert len(files) == 1
+    rrd = convert(files[0], tmp_path / "run.rrd")
+    assert sample_rows_in_rrd(rrd) == out["n_periods"] == 1000
+    run = load(tmp_path / "s")
+    for line in blueprint.PLOTS["Tank levels (cm)"] + blueprint.PLOTS["Pumps (V)"]:
+        _, values = _per_row(line, rrd)
+        field = line.selector.lstrip(".")
+        assert np.array_equal([v[0] for v in values], run.samples[field], equal_nan=True)
+    assert np.ptp(run.samples["level2_cm"]) > 0.5  # the loop really moved the tank

@@ -19,6 +19,16 @@ What the driver guarantees:
   ESTOP latch never is: someone asked for it).
 - close(): outputs to 0 (best effort), then the port is released. `safe_stop()` (base class)
   is the ESTOP-on-fault path: outputs to 0 and ESTOP latched.
+
+API beyond the DAQ interface: `set_watchdog(ms)`, `read_status() -> StatusReport`,
+`request(type, payload)` (one raw request, for commissioning), and the attributes
+`request_timeout_s`, `exchange_timeout_s` (derived on open) and `last_answer` (the raw
+EXCHANGE answer of the last reading, with the device's own t_us).
+
+Errors: PortAbsent (cannot open the port), DeviceSilent (no answer in time, twice),
+ProtocolError (answers that break the spec, wrong protocol version or channel count, another
+device at the same path), DeviceNack (NACK 2, 3, 4; NACK 1 is retried), DeviceFault (NACK 5:
+outputs locked by a latched fault), LinkLost (the port went away; reconnecting or given up).
 """
 
 from __future__ import annotations

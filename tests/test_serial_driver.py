@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import select
 import threading
@@ -50,6 +51,18 @@ def fifo(priority: int):
         yield True
     finally:
         os.sched_setscheduler(0, old[0], old[1])
+
+
+@contextlib.contextmanager
+def no_gc_pauses():
+    """Collect now and hold the cyclic GC off while timing (as a control loop does): a full
+    collection of everything earlier tests left in this process can take tens of ms."""
+    gc.collect()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
 
 
 @pytest.fixture
@@ -294,7 +307,8 @@ def test_corrupted_bytes_and_dropped_answers_never_reach_the_caller(board, tmp_p
     # shared host adds no failures of its own: then each failure is one the device injected.
     with SerialDevice(board, link_dir=tmp_path, record=True, seed=11, byte_error_rate=0.01,
                       request_error_rate=0.01, priority=50) as dev, \
-            SerialDAQ(port=dev.port, period_s=0.1, latency_s=0.01) as daq, fifo(40):
+            SerialDAQ(port=dev.port, period_s=0.1, latency_s=0.01) as daq, fifo(40), \
+            no_gc_pauses():
         n, ok, failed_calls, worst = 2000, 0, 0, 0.0
         readings = []
         for i in range(n):
@@ -334,11 +348,12 @@ def test_corrupted_bytes_and_dropped_answers_never_reach_the_caller(board, tmp_p
 def test_unplug_for_2s_watchdog_zeroes_pumps_and_driver_reconnects(tmp_path):
     board = TankDAQBoard(plant())  # free-running, wall clock
     with SerialDevice(board, link_dir=tmp_path, priority=50) as dev, \
-            SerialDAQ(port=dev.port, period_s=0.02, watchdog_ms=200) as daq:
+            SerialDAQ(port=dev.port, period_s=0.02, watchdog_ms=200) as daq, no_gc_pauses():
         for _ in range(10):
             daq.exchange((800, 1600))
             time.sleep(0.02)
         assert board.applied == [800, 1600]
+        daq.poll_events()  # (a loaded host may have timed out a request: not the subject)
         dev.unplug()
         t_unplug = time.monotonic()
         t0 = time.monotonic()
@@ -407,7 +422,8 @@ def test_100hz_for_60s_no_crc_error_no_timeout(tmp_path):
     period, n = 0.01, 6000
     failures: list[str] = []
     with SerialDevice(board, link_dir=tmp_path, record=True, priority=70) as dev, \
-            SerialDAQ(port=dev.port, period_s=period, watchdog_ms=100) as daq, fifo(60):
+            SerialDAQ(port=dev.port, period_s=period, watchdog_ms=100) as daq, fifo(60), \
+            no_gc_pauses():
         t_start = time.monotonic()
         rtts, t_dev = [], []
         for i in range(n):

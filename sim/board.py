@@ -234,6 +234,16 @@ class TankDAQBoard:
         """The board's clock, s (lock-step: simulated time)."""
         return self._device_time_s
 
+    def reseed(self, seed: int) -> None:
+        """Restart the sensor noise from `seed`: exchange()'s gauss() stream and the position
+        in exchange_lockstep()'s tables (drawn once from the constructor's seed). The tuning
+        sequencer seeds each experiment from (session seed, step), so a resumed session sees
+        the noise an uninterrupted one would have seen."""
+        with self._lock:
+            self._rng.seed(seed)
+            self._noise_i = (seed % 16384) * 4  # a multiple of 4, <= 65532
+            self._noise_j = (seed // 16384) % 65518
+
     def set_watchdog(self, timeout_ms: int) -> None:
         if not 0 <= timeout_ms <= 0xFFFF:
             raise ValueError("watchdog timeout out of range")

@@ -215,6 +215,7 @@ class ControlLoop:
         timing = timing_summary(columns, k_done, missed_total)
         timing["link_errors"] = sum(1 for e in self._events if e["kind"] == "link_error")
         timing["dropped"] = int(self.sink.dropped())
+        timing["limited_periods"] = self.supervisor.limited_periods
         return RunResult(completed=reason in ("duration", "done"), reason=reason,
                          n_periods=n_rows, columns=columns, timing=timing,
                          events=list(self._events),

@@ -19,10 +19,14 @@ Rules (configured in [safety], see rig.config.SafetyConfig), in the order they a
 
 Why these actions: a latched device fault and a lost link leave nothing to control, so they
 always trip. The two actuator rules limit the command instead of tripping: a controller that
-saturates during a set-point step is normal operation, not a fault, and the limited value is
-what the controller's anti-windup sees (the loop feeds it the applied voltage next period).
-Each limiting streak (and each change of the limiting rule within it) is recorded as one
-event, and its end as another with the count of limited periods.
+saturates during a set-point step is normal operation, not a fault. MUDE's anti-windup works
+with the controller's own limits, so `rig run` gives the controller
+min(controller.u_max_v, safety.pump_max_v) and the voltage limit here only catches a command
+that is wrong; the slew limit (default 50 V/s) is meant to catch a jumping command, not to
+shape normal operation.
+A limiting streak, or a change of the limiting rule within one, is recorded as an event, at
+most one per pump and rule per second (`limited_periods` counts every limited period; the
+loop reports it in the run's timing).
 
 `check()` returns None or a `Violation`; in `warn` mode a violation is recorded as an event
 (once per rule and run) and None is returned. The per-period cost is a few
@@ -41,6 +45,7 @@ from drivers.calibration import Calibration
 
 ALWAYS_TRIP = ("device", "link_loss")
 OVERRUN_WINDOW = 100  # periods
+LIMIT_EVENT_EVERY_S = 1.0  # at most one limiting event per pump and rule in this time
 
 
 @dataclass
@@ -102,6 +107,8 @@ class Supervisor:
         self._limiting = [0] * self.n_ao  # periods in the current limiting streak
         self._any_limiting = False
         self._limit_rule = [0] * self.n_ao  # 1 voltage limit, 2 slew rate
+        self._limit_event_t: dict[tuple[int, int], float] = {}
+        self.limit_events_suppressed = 0
         self.limited_periods = 0
         self.warnings = 0
 
@@ -242,17 +249,22 @@ class Supervisor:
             if lim:
                 if not self._limiting[i] or self._limit_rule[i] != lim:
                     self._limit_rule[i] = lim
-                    self._emit("limit", f"pump {i + 1} command {volts[i]:.3f} V limited to "
-                               f"{v:.3f} V ({'voltage limit' if lim == 1 else 'slew rate'})",
-                               t_s, pump=i + 1, asked_v=volts[i], limited_v=v,
-                               rule="pump_limit" if lim == 1 else "pump_slew")
+                    # one event per pump and rule per second at most: a noisy command at
+                    # 1 kHz can start a streak every few periods, and events cost a syscall
+                    key = (i, lim)
+                    if t_s - self._limit_event_t.get(key, -1e9) >= LIMIT_EVENT_EVERY_S:
+                        self._limit_event_t[key] = t_s
+                        self._emit("limit", f"pump {i + 1} command {volts[i]:.3f} V limited to "
+                                   f"{v:.3f} V ({'voltage limit' if lim == 1 else 'slew rate'})",
+                                   t_s, pump=i + 1, asked_v=volts[i], limited_v=v,
+                                   rule="pump_limit" if lim == 1 else "pump_slew",
+                                   limited_periods=self.limited_periods)
+                    else:
+                        self.limit_events_suppressed += 1
                 self._limiting[i] += 1
                 self.limited_periods += 1
                 volts[i] = v
             elif self._limiting[i]:
-                self._emit("limit_end", f"pump {i + 1} command within limits again after "
-                           f"{self._limiting[i]} limited periods", t_s, pump=i + 1,
-                           periods=self._limiting[i])
                 self._limiting[i] = 0
                 self._limit_rule[i] = 0
             last[i] = v

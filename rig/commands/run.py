@@ -136,7 +136,9 @@ def run(args: argparse.Namespace) -> int:
         raise RigError(f"--duration must be > 0, got {duration}")
     virtual = cfg.daq.backend == "sim" and not args.realtime
     c = cfg.controller
-    policy = MudePolicy.from_design(design, u0=u0, y0=y0, u_min=c.u_min_v, u_max=c.u_max_v,
+    # the controller's anti-windup must know the tighter of its own and the supervisor's limit
+    u_max = min(c.u_max_v, cfg.safety.pump_max_v[mv])
+    policy = MudePolicy.from_design(design, u0=u0, y0=y0, u_min=c.u_min_v, u_max=u_max,
                                     setpoint=setpoint, cv=cv, mv=mv, disturbance=disturbance,
                                     dist=dist if disturbance is not None else None)
     daq = daq_from_config(cfg, realtime=not virtual)

@@ -79,6 +79,7 @@ class SimDAQ(DAQ):
         if not self._is_open:
             return
         self.board.exchange((0, 0))  # outputs to 0, always in range
+        self._fast = None
         self._is_open = False
 
     # ------------------------------------------------------------------ periodic traffic

@@ -113,6 +113,7 @@ class TankDAQBoard:
         self._fast_sensor: SensorModel | None = None
         self._fast_gain: tuple[float, ...] = ()
         self._noise_a: list[float] | None = None
+        self._noise_seed = seed  # the tables depend on the constructor's seed only
         self._noise_b: list[float] = []
         self._noise_i = 0
         self._noise_j = 0
@@ -180,7 +181,7 @@ class TankDAQBoard:
                 self._fast_sensor = s
                 self._fast_gain = tuple(v / TANK_HEIGHT_CM for v in s.span_counts)
                 if self._noise_a is None:
-                    r = self._rng
+                    r = random.Random(self._noise_seed)  # not _rng: reseed() must not matter
                     k = math.sqrt(0.5)  # the sum of one draw of each table is N(0, 1)
                     self._noise_a = [r.gauss(0.0, k) for _ in range(65536)]
                     self._noise_b = [r.gauss(0.0, k) for _ in range(65521)]

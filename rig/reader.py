@@ -83,15 +83,15 @@ def mcap_files(path: str | Path) -> list[Path]:
 
 
 def _records(path: Path, truncated: list[Path]) -> Iterator:
-    from mcap.exceptions import McapError
+    """The file's records front to back; stops (and notes the file) at a cut-off tail."""
     from mcap.stream_reader import StreamReader
 
     with open(path, "rb") as f:
         try:
             yield from StreamReader(f, skip_magic=False).records
-        except (McapError, EOFError, ValueError, KeyError, OSError) as e:  # truncated tail
+        except Exception:  # noqa: BLE001 - a cut-off record raises EndOfFile, struct.error,
+            # a decompression error... depending on where the cut falls: all mean "ends here"
             truncated.append(path)
-            _ = e
 
 
 def _read_file(path: Path, run: Run, parts: list, times: list) -> None:

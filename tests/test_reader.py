@@ -103,3 +103,25 @@ def test_file_from_another_protobuf_writer(tmp_path):
                             publish_time=int(r[INDEX["wall_ns"]]))
         w.finish()
     assert np.array_equal(load(path).samples.block, np.array(rows))
+
+
+def test_a_file_cut_anywhere_loads_a_gap_free_prefix(tmp_path):
+    """Wherever a crash cuts the file, the reader gives the rows of the complete chunks."""
+    from rig.config import override
+
+    cfg = override(Config(), {"record.flush_s": 0.05})
+    with Recorder.start(tmp_path / "s", "run", cfg=cfg) as rec:
+        for r in stamped(rows_for(300, 0, 0, 0)):
+            rec.push(r)
+            time.sleep(0.002)
+    whole = (tmp_path / "s" / "run.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    counts = []
+    for n_bytes in range(0, len(whole), 211):
+        cut.write_bytes(whole[:n_bytes])
+        run = load(cut)
+        assert run.truncated == [cut]
+        counts.append(len(run.samples))
+        assert np.array_equal(run.samples["cycle"], np.arange(counts[-1]))
+    assert counts == sorted(counts) and len(set(counts)) > 5  # several chunks, growing
+    assert len(load(tmp_path / "s").samples) == 300 and load(tmp_path / "s").truncated == []

@@ -174,3 +174,17 @@ def test_identification_step_through_the_noisy_sim_backend():
     assert tc == pytest.approx(88.2, rel=0.06)
     assert tau == pytest.approx(1.75, abs=0.4)
     assert fit.noise_std == pytest.approx(0.05, rel=0.25)
+
+
+def test_reseed_gives_the_same_noise_whenever_it_is_called():
+    # a resumed tuning session reseeds before its first exchange, an uninterrupted one after
+    # many: both must then see the same noise
+    def noise(exchanges_before: int) -> list[int]:
+        board = TankDAQBoard(CoupledTanks(), lockstep_period_s=0.1, seed=5)
+        for _ in range(exchanges_before):
+            board.exchange_lockstep((0, 0))
+        board.reseed(77)
+        return [board.exchange_lockstep((0, 0))[1][0] for _ in range(50)]
+
+    assert noise(0) == noise(30)
+    assert len(set(noise(0))) > 3  # it is noise

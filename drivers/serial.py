@@ -10,13 +10,18 @@ What the driver guarantees:
   one allowed retry still fits in the period. `exchange()` therefore returns or raises
   within `exchange_timeout_s` <= the period.
 - Anomalies are counted in `self.stats` and each one is also a `LinkEvent` (poll_events()).
-- On open: HELLO (protocol 1, 4 inputs, 2 outputs), latched faults cleared (the operator
-  starting a session is the one clearing them), SET_WATCHDOG from the config.
+- On open: HELLO (protocol 1, 4 inputs, 2 outputs), READ_STATUS, SET_WATCHDOG from the
+  config.
 - When the port vanishes (USB unplug) the exchange in progress raises LinkLost at once; later
   exchanges try to reopen the same path with back-off (raising LinkLost quickly meanwhile)
   until it is back, for at most `reconnect_s`. After a reconnect the same device must answer
-  HELLO, the watchdog is set again, and a WDT_TRIPPED latched while away is cleared (an
-  ESTOP latch never is: someone asked for it).
+  HELLO and the watchdog is set again.
+- Latched faults (the same policy as the CAN backend, `auto_clear`): by default ("never")
+  the driver clears nothing; readings report WDT_TRIPPED / ESTOP with ao_applied 0 until the
+  caller (supervisor, operator) calls clear_faults(), because whether the pumps may run
+  again is decided above the link. "open" clears a WDT_TRIPPED found at open, "reconnect"
+  also the one a link loss left. ESTOP is never cleared automatically. Each latched fault
+  found is an event.
 - close(): outputs to 0 (best effort), then the port is released. `safe_stop()` (base class)
   is the ESTOP-on-fault path: outputs to 0 and ESTOP latched.
 
@@ -78,7 +83,8 @@ class SerialDAQ(DAQ):
 
     def __init__(self, port: str = "", baud: int = 115200, *, period_s: float = 0.1,
                  watchdog_ms: int = 500, reconnect_s: float = 10.0, latency_s: float = 0.002,
-                 control_timeout_s: float = 0.1, backoff_s: tuple[float, float] = (0.05, 0.5)):
+                 control_timeout_s: float = 0.1, backoff_s: tuple[float, float] = (0.05, 0.5),
+                 auto_clear: str = "never"):
         super().__init__()
         self.port = str(port)
         self.baud = int(baud)
@@ -88,6 +94,9 @@ class SerialDAQ(DAQ):
         self.latency_s = float(latency_s)
         self.control_timeout_s = float(control_timeout_s)
         self.backoff_s = backoff_s
+        if auto_clear not in ("never", "open", "reconnect"):
+            raise ValueError(f"auto_clear must be never, open or reconnect, got {auto_clear!r}")
+        self.auto_clear = auto_clear
         self._ser: Any = None
         self._dec = sc.FrameDecoder()
         self._seq = 0
@@ -114,7 +123,7 @@ class SerialDAQ(DAQ):
         s = cfg.daq.serial
         return cls(port=s.port, baud=s.baud, period_s=cfg.loop.period_s,
                    watchdog_ms=s.watchdog_ms, reconnect_s=s.reconnect_s,
-                   latency_s=getattr(s, "latency_ms", 2.0) / 1000.0)
+                   latency_s=s.latency_ms / 1000.0, auto_clear=s.auto_clear)
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> DeviceInfo:
@@ -298,13 +307,17 @@ class SerialDAQ(DAQ):
         self._derive_timeouts(hello)
         status = self.read_status().status
         latched = status & LATCHED
-        if latched and (first or not status & Status.ESTOP):
+        clear = (latched == Status.WDT_TRIPPED
+                 and self.auto_clear in (("open", "reconnect") if first else ("reconnect",)))
+        if clear:
             self.clear_faults()
-            self._event("faults_cleared", f"cleared latched {'|'.join(Status.names(latched))} "
-                        f"on {'open' if first else 'reconnect'}", status=status)
+            self._event("faults_cleared", f"cleared a latched WDT_TRIPPED on "
+                        f"{'open' if first else 'reconnect'} (auto_clear={self.auto_clear})",
+                        status=status)
         elif latched:
-            self._event("fault_latched", "ESTOP is latched on the device: outputs stay at 0 "
-                        "until clear_faults()", status=status)
+            self._event("fault_latched", f"{'|'.join(Status.names(latched))} latched on the "
+                        "device: outputs stay at 0 until clear_faults()", status=status)
+        self._status = status if not clear else None
         self.set_watchdog(self.watchdog_ms)
         self._t_last_us = None
         return DeviceInfo(backend="serial", proto=hello.proto, fw_version=hello.fw_version,

@@ -51,6 +51,9 @@ class SerialConfig:
     latency_ms: float = _f(2.0, "allowance for USB/driver latency added to the wire time of each "
                            "request (FTDI adapters: their latency timer, often 16)", lo=0.0,
                            hi=1000.0)
+    auto_clear: str = _f("never", "clear a latched WDT_TRIPPED by itself: never, found at open, "
+                         "or also after a reconnect (ESTOP never)",
+                         choices=("never", "open", "reconnect"))
 
 
 @dataclass(frozen=True)

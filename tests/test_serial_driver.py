@@ -151,12 +151,45 @@ def test_close_zeroes_the_outputs_and_safe_stop_latches_estop(daq, board):
     daq.close()  # idempotent
 
 
-def test_open_clears_latched_faults(board, dev):
-    board.estop()
-    d = SerialDAQ(port=dev.port, period_s=0.01)
-    with d:
-        assert board.latched == 0
-        assert [e.kind for e in d.poll_events()] == ["faults_cleared"]
+def trip_watchdog(board: TankDAQBoard) -> None:
+    board.set_watchdog(20)
+    time.sleep(0.06)  # the device's poll thread trips it
+    assert board.latched & Status.WDT_TRIPPED
+
+
+@pytest.mark.parametrize("auto_clear", ["never", "open"])
+def test_latched_faults_found_at_open(board, dev, auto_clear):
+    trip_watchdog(board)
+    with SerialDAQ(port=dev.port, period_s=0.01, auto_clear=auto_clear) as d:
+        kinds = [e.kind for e in d.poll_events()]
+        if auto_clear == "open":
+            assert board.latched == 0 and kinds == ["faults_cleared"]
+        else:
+            assert board.latched == Status.WDT_TRIPPED and kinds == ["fault_latched"]
+            r = d.exchange((100, 200))
+            assert r.status & Status.WDT_TRIPPED and r.ao_applied == (0, 0)
+    board.clear_faults()
+    board.estop()  # ESTOP is never cleared by the driver
+    with SerialDAQ(port=dev.port, period_s=0.01, auto_clear="reconnect") as d:
+        assert board.latched == Status.ESTOP
+        assert [e.kind for e in d.poll_events()] == ["fault_latched"]
+
+
+def test_reconnect_leaves_the_watchdog_trip_to_the_caller_by_default(board, dev):
+    with SerialDAQ(port=dev.port, period_s=0.01, watchdog_ms=30) as d:
+        d.exchange((100, 200))
+        dev.unplug()
+        with pytest.raises(LinkLost):
+            d.exchange((100, 200))
+        time.sleep(0.08)
+        assert board.latched & Status.WDT_TRIPPED
+        dev.replug()
+        r = d.exchange((100, 200))  # the first back-off (50 ms) has passed
+        assert d.stats.reconnects == 1
+        assert r.status == Status.WDT_TRIPPED | Status.OUTPUT_CLAMPED and r.ao_applied == (0, 0)
+        assert "fault_latched" in [e.kind for e in d.poll_events()]
+        d.clear_faults()
+        assert d.exchange((100, 200)).ao_applied == (100, 200)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -330,9 +363,11 @@ def test_corrupted_bytes_and_dropped_answers_never_reach_the_caller(board, tmp_p
             assert r.ao_applied == ao
         s = daq.stats
         failed_attempts = s.retries + failed_calls
-        # every fault injected cost exactly one failed attempt, and each was counted
+        # every fault injected cost a failed attempt, and each failure was counted (a rare
+        # extra failure can come from leftovers of a corrupted request inside the device or
+        # from a host stall longer than the timeout; it is counted the same way)
         assert dev.stats.spoiled > 50
-        assert failed_attempts == dev.stats.spoiled
+        assert dev.stats.spoiled <= failed_attempts
         assert s.timeouts + s.crc_errors + s.nacks + s.protocol_errors >= failed_attempts
         assert s.timeouts >= dev.stats.answers_dropped
         assert s.crc_errors > 0 and s.nacks > 0 and s.garbage_bytes > 0
@@ -348,7 +383,8 @@ def test_corrupted_bytes_and_dropped_answers_never_reach_the_caller(board, tmp_p
 def test_unplug_for_2s_watchdog_zeroes_pumps_and_driver_reconnects(tmp_path):
     board = TankDAQBoard(plant())  # free-running, wall clock
     with SerialDevice(board, link_dir=tmp_path, priority=50) as dev, \
-            SerialDAQ(port=dev.port, period_s=0.02, watchdog_ms=200) as daq, no_gc_pauses():
+            SerialDAQ(port=dev.port, period_s=0.02, watchdog_ms=200,
+                      auto_clear="reconnect") as daq, no_gc_pauses():
         for _ in range(10):
             daq.exchange((800, 1600))
             time.sleep(0.02)

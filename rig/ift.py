@@ -69,11 +69,17 @@ from scipy.signal import lfilter
 from rig.discrete import DelayLine, fopdt_response, lag, lag_ratio, pole
 from rig.errors import RigError
 
-METHODS = ("best", "paper")
+METHODS = ("best", "ift", "paper")
 
-# best method: steps whose size is within this many times the noise expectation (step_snr)
+# ift method: steps whose size is within this many times the noise expectation (step_snr)
 # are averaged with gamma = 1/(1 + m) instead of taken in full
 SNR_AVERAGE = 10.0
+# best method: the same rule, with step_snr measured against the exact noise of the fit
+# (about 1 for a pure-noise step)
+SNR_AVERAGE_BEST = 4.0
+# best method: Levenberg-Marquardt on the recorded data (iterations, log-parameter step cap)
+FIT_ITERATIONS = 60
+FIT_MAX_LOG_STEP = 0.5
 
 
 class IftError(RigError):
@@ -102,6 +108,8 @@ def plan(method: str) -> tuple[ExperimentSpec, ...]:
     if method == "paper":
         return (_E1, _E2, _E3)
     if method == "best":
+        return (_E1, _E1B)
+    if method == "ift":
         return (_E1, _E1B, _E2, _E3)
     raise IftError(f"unknown IFT method {method!r} (choose from {', '.join(METHODS)})")
 
@@ -310,9 +318,173 @@ class IftStep:
                 "next_theta": list(self.next_theta), "gradient": self.gradient.tolist(),
                 "R": self.R.tolist(), "cost": self.cost, "cost_unbiased": self.cost_unbiased,
                 "step": self.step.tolist(), "gamma": self.gamma, "accepted": self.accepted,
-                "reason": self.reason,
+                "reason": self.reason, "cost_se": self.cost_se,
+                "base_theta": list(self.base_theta), "base_step": list(self.base_step),
+                "converged_count": self.converged_count,
                 **{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                    for k, v in self.diagnostics.items()}}
+
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> IftStep:
+        """The step back from as_dict() (a resumed session's previous iteration)."""
+        try:
+            theta = tuple(float(x) for x in d["theta"])
+            step = np.asarray(d["step"], float)
+            return cls(iteration=int(d["iteration"]), method=str(d["method"]), theta=theta,
+                       next_theta=tuple(float(x) for x in d["next_theta"]),
+                       gradient=np.asarray(d["gradient"], float), R=np.asarray(d["R"], float),
+                       cost=float(d["cost"]), cost_unbiased=float(d["cost_unbiased"]),
+                       cost_se=float(d.get("cost_se", 0.0)), step=step,
+                       gamma=float(d["gamma"]), accepted=bool(d["accepted"]),
+                       reason=str(d["reason"]),
+                       base_theta=tuple(float(x) for x in d.get("base_theta", theta)),
+                       base_step=np.asarray(d.get("base_step", step), float),
+                       converged_count=int(d.get("converged_count", 0)))
+        except (KeyError, TypeError, ValueError) as e:
+            raise IftError(f"IFT: not a saved IFT step ({e})") from None
+
+
+def closed_loop(theta, plant_theta, r: np.ndarray, *, h: float, lam: float = 1.0
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Noise-free (y, u, dhat) of the independent loop with model theta on the FOPDT plant
+    plant_theta, driven by r' from rest (the arithmetic of rig.mude.IndependentMude, as
+    closed-loop transfer functions over characteristic_poly)."""
+    return _LoopModel(theta, np.asarray(r, float), h, lam).signals(plant_theta)
+
+
+class _LoopModel:
+    """The recorded experiment's loop (controller theta, excitation r') predicted for an
+    FOPDT plant: what the best method fits to the records."""
+
+    def __init__(self, theta, r: np.ndarray, h: float, lam: float):
+        self.theta, self.r, self.h, self.lam = tuple(float(x) for x in theta), r, h, lam
+        self.lead = np.array([1.0, -controller_polys(*self.theta, lam, h)[2]])
+
+    def signals(self, plant) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        num, den = fopdt_polys(*plant, self.h)
+        pc = characteristic_poly(self.theta, self.lam, num, den, self.h)
+        with np.errstate(all="ignore"):  # an unstable candidate diverges: rejected by the fit
+            y = lfilter(np.convolve(self.lead, num), pc, self.r)
+            u = lfilter(np.convolve(self.lead, den), pc, self.r)
+        return y, u, self.r - u
+
+    def predict(self, p: np.ndarray) -> np.ndarray:
+        """[y; dhat] for the plant exp(p) (log-parameters keep k, T, tau positive)."""
+        y, _, d = self.signals(np.exp(p))
+        return np.concatenate([y, d])
+
+    def jacobian(self, p: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+        """(2N, 3): d[y; dhat]/d log(plant), central differences."""
+        cols = []
+        for j in range(3):
+            e = np.zeros(3)
+            e[j] = eps
+            cols.append((self.predict(p + e) - self.predict(p - e)) / (2 * eps))
+        return np.stack(cols, axis=1)
+
+    def fit(self, meas: np.ndarray, p0: np.ndarray, jac0: np.ndarray) -> tuple[np.ndarray, int]:
+        """Levenberg-Marquardt least squares of meas - predict(p) from p0."""
+        p = np.asarray(p0, float).copy()
+        e = meas - self.predict(p)
+        s = float(e @ e)
+        mu, jac, it = 1e-3, jac0, 0
+        for it in range(1, FIT_ITERATIONS + 1):
+            a, b = jac.T @ jac, jac.T @ e
+            while True:
+                dp = np.linalg.solve(a + mu * np.diag(np.diag(a)) + 1e-15 * np.trace(a)
+                                     * np.eye(3), b)
+                big = np.max(np.abs(dp)) / FIT_MAX_LOG_STEP
+                if big > 1.0:  # a trust region in log-parameters
+                    dp = dp / big
+                e_new = meas - self.predict(p + dp)
+                s_new = float(e_new @ e_new)
+                if math.isfinite(s_new) and s_new <= s:
+                    break
+                mu *= 4.0
+                if mu > 1e10:
+                    return p, it
+            p, e, gain, s = p + dp, e_new, s - s_new, s_new
+            mu = max(mu / 3.0, 1e-12)
+            if np.max(np.abs(dp)) < 1e-9 or gain <= 1e-14 * max(s, 1e-300):
+                break
+            jac = self.jacobian(p)
+        return p, it
+
+
+def _noise_polys(theta, plant, h: float, lam: float):
+    """(by, bd, pc): the sensor noise xi reaches y as xi - (by/pc) xi and dhat as (bd/pc) xi
+    in the independent loop with model theta on the FOPDT plant `plant`."""
+    num, den = fopdt_polys(*plant, h)
+    g, an, _, _ = controller_polys(*theta, lam, h)
+    cn = g * np.array([1.0, -an])
+    return (np.convolve(cn, num), np.convolve(cn, den),
+            characteristic_poly(theta, lam, num, den, h))
+
+
+def _best_estimate(th: np.ndarray, records: Mapping[str, Record], h: float, lam: float):
+    """best: fit the FOPDT plant to the closed-loop records of e1 and e1b (see the module
+    docstring); the gradient and R are those of the same cost at theta."""
+    r1, y1, _, d1 = records["e1"].normalised()
+    rb, yb, _, db = records["e1b"].normalised()
+    if not np.allclose(rb, r1):
+        raise IftError("IFT best: e1b must repeat e1's excitation")
+    n = len(r1)
+    yr = fopdt_response(r1, *th, h)
+    ey1, eyb = y1 - yr, yb - yr
+    prod = ey1 * eyb + d1 * db
+    cost_u = float(np.sum(prod) / (2 * n))
+    cost_se = float(np.sqrt(np.sum((prod - prod.mean()) ** 2)) / (2 * n))
+    cost = float((ey1 @ ey1 + d1 @ d1) / (2 * n))
+    meas = np.concatenate([(y1 + yb) / 2, (d1 + db) / 2])
+    # (xi1 - xib)/2 has exactly the covariance of the noise (xi1 + xib)/2 left in meas
+    ny, nd = (y1 - yb) / 2, (d1 - db) / 2
+    model = _LoopModel(th, r1, h, lam)
+    p0 = np.log(th)
+    e0 = meas - model.predict(p0)
+    jac0 = model.jacobian(p0)
+    jt = jac0 / th  # d[y; dhat]/dtheta
+    a = jt.T @ jt
+    R = 0.5 * (a + a.T) / n
+    g = -(jt.T @ e0) / n
+    try:
+        lin = np.linalg.solve(a + 1e-12 * np.trace(a) * np.eye(3), jt.T @ e0)
+    except np.linalg.LinAlgError:
+        raise IftError("IFT: Gauss-Newton matrix is singular (no excitation?)") from None
+    p_fit, fit_it = model.fit(meas, p0, jac0)
+    gn = np.exp(p_fit) - th
+    theta_fit = np.exp(p_fit)
+    # The fit's noise: white sensor noise xi enters y and dhat through the loop's noise
+    # transfer functions S_y, S_d (exact for the loop with the fitted plant); the linearised
+    # fit's covariance is s2 A^-1 W'W A^-1 with W = S_y' J_y + S_d' J_d, s2 the variance of
+    # (xi1 + xib)/2, measured from the e1 - e1b difference (same covariance).
+    by, bd, pc = _noise_polys(th, theta_fit, h, lam)
+    imp = np.zeros(n)
+    imp[0] = 1.0
+    energy = float(np.sum((imp - lfilter(by, pc, imp)) ** 2) + np.sum(lfilter(bd, pc, imp) ** 2))
+    s2 = float(ny @ ny + nd @ nd) / (n * energy)
+    w = np.zeros((n, 3))
+    for j in range(3):
+        jy, jd = jt[:n, j], jt[n:, j]
+        w[:, j] = (jy - lfilter(by, pc, jy[::-1])[::-1]) + lfilter(bd, pc, jd[::-1])[::-1]
+    a_inv = np.linalg.inv(a + 1e-12 * np.trace(a) * np.eye(3))
+    cov = s2 * a_inv @ (w.T @ w) @ a_inv
+    cov = 0.5 * (cov + cov.T)
+    if s2 > 0:
+        signal = float(lin @ np.linalg.solve(cov, lin))
+        step_snr = signal / 3.0
+    else:
+        step_snr = math.inf if np.any(lin != 0) else 0.0
+    e_fit = meas - model.predict(p_fit)
+    diag = {"noise_var": 2.0 * s2,
+            "step_snr": step_snr, "theta_fit": theta_fit.tolist(),
+            "fit_se": np.sqrt(np.maximum(np.diag(cov), 0.0)).tolist(),
+            "fit_iterations": fit_it,
+            "fit_rms": float(np.sqrt(np.mean(e_fit ** 2))),
+            "residual_rms": float(np.sqrt(np.mean(e0[:n] ** 2))),
+            "dhat_rms": float(np.sqrt(np.mean(e0[n:] ** 2))),
+            "cond_R": float(np.linalg.cond(R))}
+    return g, R, cost, cost_u, cost_se, gn, diag
 
 
 def _limit_step(theta: np.ndarray, step: np.ndarray, max_step: float) -> tuple[np.ndarray, float]:
@@ -324,9 +496,15 @@ def _limit_step(theta: np.ndarray, step: np.ndarray, max_step: float) -> tuple[n
 
 
 def ift_step(theta, records: Mapping[str, Record], *, h: float, lam: float = 1.0,
-             method: str = "best", iteration: int = 1, previous: IftStep | None = None,
+             method: str = "best", iteration: int = 1, previous: IftStep | dict | None = None,
              gamma0: float = 1.0, max_step: float = 0.5) -> IftStep:
-    """Gradient, Gauss-Newton matrix, cost and the next theta from one iteration's records."""
+    """Gradient, Gauss-Newton matrix, cost and the next theta from one iteration's records.
+
+    previous: the step of the iteration before (an IftStep, or its as_dict() after a resume);
+    without it the best and ift methods neither average nor backtrack.
+    """
+    if isinstance(previous, Mapping):
+        previous = IftStep.from_dict(previous)
     specs = plan(method)
     missing = [s.name for s in specs if s.name not in records]
     if missing:
@@ -334,24 +512,40 @@ def ift_step(theta, records: Mapping[str, Record], *, h: float, lam: float = 1.0
     th = np.asarray(theta, dtype=float)
     if th.shape != (3,) or not np.all(th > 0) or not np.all(np.isfinite(th)):
         raise IftError(f"IFT: theta must be three positive numbers, got {theta}")
-    r1, y1, u1, d1 = records["e1"].normalised()
-    _, y2, u2, _ = records["e2"].normalised()
-    _, y3, u3, _ = records["e3"].normalised()
-    n = len(r1)
+    n = len(records["e1"].y)
     for name in records:
         if name in {s.name for s in specs} and len(records[name].y) != n:
             raise IftError(f"IFT: experiment {name} has {len(records[name].y)} samples, "
                            f"e1 has {n}")
+    if method == "best":
+        g, R, cost, cost_u, cost_se, gn, diag = _best_estimate(th, records, h, lam)
+        snr_limit = SNR_AVERAGE_BEST
+    else:
+        g, R, cost, cost_u, cost_se, gn, diag = _measured_estimate(th, records, h, lam,
+                                                                   method)
+        snr_limit = SNR_AVERAGE
+    step_snr = diag["step_snr"]
+    return _decide(th, method, iteration, previous, gamma0, max_step, g, R, cost, cost_u,
+                   cost_se, gn, step_snr, snr_limit, diag)
+
+
+def _measured_estimate(th: np.ndarray, records: Mapping[str, Record], h: float, lam: float,
+                       method: str):
+    """paper / ift: the gradient from the sensitivity experiments e2, e3."""
+    r1, y1, u1, d1 = records["e1"].normalised()
+    _, y2, u2, _ = records["e2"].normalised()
+    _, y3, u3, _ = records["e3"].normalised()
+    n = len(r1)
     fl = _Filters(*th, lam, h)
     yr, dyr = fl.dyr(r1)
     est_dy = -fl.dC1(y2) + fl.dF(y3)
     est_dd = fl.dC1(u2) - fl.dF(u3)
     psi_y = est_dy - dyr
     ey1 = y1 - yr
-    if method == "best":
+    if method == "ift":
         rb, yb, _, db = records["e1b"].normalised()
         if not np.allclose(rb, r1):
-            raise IftError("IFT best: e1b must repeat e1's excitation")
+            raise IftError("IFT ift: e1b must repeat e1's excitation")
         ey, ed = yb - yr, db
         prod = ey1 * ey + d1 * ed
         cost_u = float(np.sum(prod) / (2 * n))
@@ -370,8 +564,8 @@ def ift_step(theta, records: Mapping[str, Record], *, h: float, lam: float = 1.0
     except np.linalg.LinAlgError:
         raise IftError("IFT: Gauss-Newton matrix is singular (no excitation?)") from None
     # the measurement noise seen in the residuals: half the mean square of e1 - e1b
-    noise_var = float(np.mean((ey1 - ey) ** 2) / 2) if method == "best" else math.nan
-    if method == "best":
+    noise_var = float(np.mean((ey1 - ey) ** 2) / 2) if method == "ift" else math.nan
+    if method == "ift":
         noise_var += float(np.mean((d1 - ed) ** 2) / 2)
     # Mahalanobis size of the step against what the noise alone would produce (about 1 when
     # the step is noise: E[gn' R gn] ~ 3 noise_var / N for white residual noise)
@@ -380,8 +574,14 @@ def ift_step(theta, records: Mapping[str, Record], *, h: float, lam: float = 1.0
             "residual_rms": float(np.sqrt(np.mean(ey ** 2))),
             "dhat_rms": float(np.sqrt(np.mean(ed ** 2))),
             "cond_R": float(np.linalg.cond(R))}
+    return g, R, cost, cost_u, cost_se, gn, diag
 
-    accepted, reason = True, "Gauss-Newton step"
+
+def _decide(th, method, iteration, previous, gamma0, max_step, g, R, cost, cost_u, cost_se,
+            gn, step_snr, snr_limit, diag) -> IftStep:
+    """The step rule: the paper's gamma0/i, or full steps with backtracking and averaging."""
+    full = "fitted step" if method == "best" else "Gauss-Newton step"
+    accepted, reason = True, full
     converged = previous.converged_count if previous is not None else 0
     if method == "paper":
         gamma = gamma0 / iteration
@@ -406,10 +606,10 @@ def ift_step(theta, records: Mapping[str, Record], *, h: float, lam: float = 1.0
             # (noise-free records never average: the plain Gauss-Newton fixed point is exact;
             # a step clearly above the noise is taken in full, which keeps a slow 1/m gain
             # from stalling a deterministic approach)
-            if step_snr < SNR_AVERAGE:
+            if step_snr < snr_limit:
                 converged += 1
                 gamma = 1.0 / (1 + converged)
-                reason = f"Gauss-Newton step, averaging gamma = 1/{1 + converged}"
+                reason = f"{full}, averaging gamma = 1/{1 + converged}"
             step = gamma * base_step
         else:
             step = base_step

@@ -111,7 +111,8 @@ def test_noise_free_fixed_point_is_the_true_theta():
 
 def test_plans_and_references():
     assert [s.name for s in ift.plan("paper")] == ["e1", "e2", "e3"]
-    assert [s.name for s in ift.plan("best")] == ["e1", "e1b", "e2", "e3"]
+    assert [s.name for s in ift.plan("best")] == ["e1", "e1b"]
+    assert [s.name for s in ift.plan("ift")] == ["e1", "e1b", "e2", "e3"]
     with pytest.raises(ift.IftError):
         ift.plan("fast")
     exc = ift.excitation(0.5, 10.0, H, period_s=4.0)

@@ -181,6 +181,8 @@ class ControlLoop:
                             + ", ".join(granted["refused"]), 0.0, granted=granted)
         # this run's rows, preallocated (n_total rows at most; untouched pages cost nothing)
         data = np.empty((n_total, N_FIELDS))
+        if self.clock.realtime:  # touch every page now, not in a period (page faults)
+            data.fill(NAN)
         self._n_rows = 0
         trip: Violation | None = None
         reason = "duration"

@@ -13,7 +13,9 @@ naive loop = wake-up minus the end of the requested sleep (the sleep's own overs
 drift_us = how far behind the ideal schedule the last period started; missed = periods
 skipped (hard loop) or lost against the schedule (naive loop: drift / period).
 Host stalls (lateness over 300 us) are listed, not hidden: this VM's host stalls the guest
-for 0.4-1.6 ms now and then and no guest setting prevents it.
+for 0.4-1.6 ms now and then and no guest setting prevents it. To tell the host's stalls from
+the loop's, the same run also times a bare loop: the same deadlines, clock and real-time
+settings with no work at all (`bare`).
 """
 
 from __future__ import annotations
@@ -136,6 +138,42 @@ def naive_loop(daq, cal, policy, sink, h: float, duration_s: float) -> dict:
             "duration_s": float(elapsed)}
 
 
+def bare_loop(h: float, duration_s: float, spin_s: float, cfg) -> dict:
+    """The same deadlines and real-time settings with no work at all: what the host alone does
+    to the wake-ups (its stalls), measured in the same run as the loop."""
+    import numpy as np
+
+    from rig.clock import WallClock
+    from rig.rt import RealtimeSettings
+
+    clock = WallClock(spin_s=spin_s)
+    n = max(2, int(round(duration_s / h)))
+    lat = np.empty(n)
+    rt = RealtimeSettings(priority=cfg.loop.priority, cpu=cfg.loop.cpu)
+    rt.apply()
+    try:
+        wait_until = clock.wait_until
+        t0 = clock.now()
+        k = i = missed = 0
+        while k < n:
+            late = wait_until(t0 + k * h) - (t0 + k * h)
+            if late >= h:
+                m = int(late / h)
+                missed += m
+                k += m
+                if k >= n:
+                    break
+                late -= m * h
+            lat[i] = late * 1e6
+            i += 1
+            k += 1
+    finally:
+        rt.restore()
+    lat = lat[:i]
+    return {"cycles": n, "lateness_us": _stats(lat, h), "missed": missed,
+            "n_stalls": int((lat > STALL_US).sum()) + missed, "duration_s": duration_s}
+
+
 def run(args: argparse.Namespace):
     import numpy as np
 
@@ -195,12 +233,13 @@ def run(args: argparse.Namespace):
             "spin_us": spin_us, "duration_s": args.duration,
         }
         naive = naive_loop(daq, cal, bench_policy(cfg, h), sink, h, naive_s)
+        bare = bare_loop(h, naive_s, spin_us * 1e-6, cfg)
         rec = {}
         if not args.no_record:
             rec = sink.close()
     result = {**hard, "recording": not args.no_record, "live": not (args.no_record or args.no_live),
               "recorder": rec, "device": "sim backend, free-running, in process",
-              "naive": naive}
+              "naive": naive, "bare": bare}
     lines = [f"rig bench loop: {args.rate:g} Hz, {args.duration:g} s hard loop, "
              f"{naive_s:g} s naive loop; recording {'on' if result['recording'] else 'off'}, "
              f"live {'on' if result['live'] else 'off'}; spin {spin_us:g} us; "
@@ -210,6 +249,10 @@ def run(args: argparse.Namespace):
         lines.append(f"  {name}: {r['rate_hz']:.2f} Hz, {r['cycles']} cycles, lateness p50 "
                      f"{la['p50']:.1f} p99 {la['p99']:.1f} p99.9 {la['p999']:.1f} max "
                      f"{la['max']:.1f} us, missed {r['missed']}, drift {r['drift_us']:.0f} us")
+    lb = bare["lateness_us"]
+    lines.append(f"  bare : the same deadlines with no work, {naive_s:g} s: lateness p99.9 "
+                 f"{lb['p999']:.1f} max {lb['max']:.1f} us, missed {bare['missed']} (the host's "
+                 "own stalls)")
     if stalls:
         worst = sorted(stalls, key=lambda s: -s["lateness_us"])[:5]
         lines.append(f"  host stalls over {STALL_US:g} us: {len(stalls)} (worst: "

@@ -20,7 +20,8 @@ pump, [channels] dist_pump). On the sim backend the run is in virtual time (as f
 CPU allows) unless --realtime; other backends always run in real time.
 
 Output: IAE per window between profile changes, loop timing, safety events; the session
-directory holds the MCAP recording (run.mcap) and result.json.
+directory holds the MCAP recording (run.mcap) and result.json. Exit code 0 when the run
+completed, 1 when it stopped early (safety trip, Ctrl-C), 2 for a usage error.
 
 Example (the paper's evaluation):
   rig run --design 19.207,88.24,1.7452 --setpoint-profile 0:15,100:18,700:15 \\
@@ -183,7 +184,9 @@ def run(args: argparse.Namespace) -> int:
         "disturbance_profile": str(disturbance) if disturbance else None,
         "iae": windows, "iae_total": sum(w["iae"] for w in windows),
         "timing": result.timing, "trip": result.trip,
-        "events": [e for e in result.events if e["kind"] not in ("link_error",)][:200],
+        "safety_events": [e for e in result.events
+                          if e["kind"] in ("trip", "warning", "limit", "watchdog_cleared")][:200],
+        "events": result.events[:500], "n_events": len(result.events),
         "recorder": summary,
     }
     session.write_json("result.json", out)

@@ -457,7 +457,9 @@ class SerialDAQ(DAQ):
             raise LinkLost(f"serial link to {self.port} is down")
         if dec.pending:
             # Leftovers of an earlier answer: nothing in them can be this request's answer.
+            g, c = dec.garbage_bytes, dec.crc_errors
             self._account(dec.flush(), -1, name)
+            self._count_garbage(g, c, "an earlier answer")
         seq = self._next_seq()
         garbage0, crc0 = dec.garbage_bytes, dec.crc_errors
         deadline = time.monotonic() + timeout_s

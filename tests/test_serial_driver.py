@@ -216,6 +216,12 @@ def test_device_silent():
         os.close(slave)
 
 
+def test_pyserial_urls_work_and_an_echoing_line_is_diagnosed():
+    """Any pyserial URL opens; loop:// echoes our own request, which is not an answer."""
+    with pytest.raises(ProtocolError, match="answer to HELLO has type HELLO"):
+        SerialDAQ(port="loop://", control_timeout_s=0.05).open()
+
+
 def test_wrong_protocol_version_is_refused():
     """A board built by someone else that answers HELLO with protocol 2."""
     master, slave = os.openpty()

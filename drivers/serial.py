@@ -117,6 +117,7 @@ class SerialDAQ(DAQ):
         self._next_attempt = 0.0
         self._backoff = backoff_s[0]
         self._attempts_since_loss = 0
+        self._reconnecting = False
 
     @classmethod
     def from_config(cls, cfg: Any, *, realtime: bool = False) -> SerialDAQ:
@@ -265,6 +266,9 @@ class SerialDAQ(DAQ):
             raise LinkLost(f"serial link to {self.port} lost {away:.2f} s ago; reconnecting "
                            f"(next attempt in {self._next_attempt - now:.2f} s)")
         self._attempts_since_loss += 1
+        # A reconnect runs inside exchange(): its requests get the exchange's timeouts, so
+        # a port that is back but whose device is silent costs about one period, not more.
+        self._reconnecting = True
         try:
             self._open_port()
             self._handshake(first=False)
@@ -280,6 +284,8 @@ class SerialDAQ(DAQ):
                 raise
             raise LinkLost(f"serial link to {self.port} lost {away:.2f} s ago; reconnect "
                            f"attempt {self._attempts_since_loss} failed ({e})") from None
+        finally:
+            self._reconnecting = False
         self.stats.reconnects += 1
         self._event("reconnected", f"serial link to {self.port} back after {away:.2f} s "
                     f"({self._attempts_since_loss} attempts)", away_s=away)
@@ -331,10 +337,13 @@ class SerialDAQ(DAQ):
 
     def _hello(self) -> sc.Hello:
         last: DAQError | None = None
-        for _ in range(3):  # a board just enumerated may miss the first request
+        # On open a board just enumerated may miss the first request: three tries. On a
+        # reconnect (inside an exchange) one quick try: the back-off brings the next.
+        tries, timeout = (1, self.request_timeout_s) if self._reconnecting else (
+            3, self.control_timeout_s)
+        for _ in range(tries):
             try:
-                return sc.unpack_hello(self._transact(sc.HELLO, b"", self.control_timeout_s)
-                                       .payload)
+                return sc.unpack_hello(self._transact(sc.HELLO, b"", timeout).payload)
             except _AttemptFailed as e:
                 last = e.error
             except sc.CodecError as e:
@@ -360,15 +369,18 @@ class SerialDAQ(DAQ):
         self.exchange_timeout_s = 2.0 * self.request_timeout_s
 
     def _control(self, ftype: int, payload: bytes = b"") -> sc.Frame:
-        """A control request (idempotent): one retry on a curable failure."""
+        """A control request (idempotent): one retry on a curable failure (none, and the
+        exchange timeout, while reconnecting inside an exchange)."""
         self._ensure_link()
         failure: DAQError | None = None
-        for attempt in range(2):
+        attempts, timeout = (1, self.request_timeout_s) if self._reconnecting else (
+            2, self.control_timeout_s)
+        for attempt in range(attempts):
             if attempt:
                 self.stats.retries += 1
                 self._event("retry", f"retrying {sc.type_name(ftype)} after: {failure}")
             try:
-                return self._transact(ftype, payload, self.control_timeout_s)
+                return self._transact(ftype, payload, timeout)
             except _AttemptFailed as e:
                 failure = e.error
         assert failure is not None

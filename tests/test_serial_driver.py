@@ -432,6 +432,27 @@ def test_unplug_for_2s_watchdog_zeroes_pumps_and_driver_reconnects(tmp_path):
         assert "faults_cleared" in kinds and "reconnected" in kinds
 
 
+def test_a_silent_port_at_the_path_costs_one_timeout_per_reconnect_attempt(board, dev):
+    with SerialDAQ(port=dev.port, period_s=0.01) as d:
+        d.exchange((100, 200))
+        dev.unplug()
+        with pytest.raises(LinkLost):
+            d.exchange((100, 200))
+        master, slave = os.openpty()  # something at the path that never answers
+        os.symlink(os.ttyname(slave), dev.port)
+        try:
+            time.sleep(0.06)  # the first back-off
+            t0 = time.monotonic()
+            with pytest.raises(LinkLost, match="reconnect attempt 1 failed"):
+                d.exchange((100, 200))
+            assert time.monotonic() - t0 < d.request_timeout_s + SCHED_ALLOWANCE_S
+            assert "reconnect_failed" in [e.kind for e in d.poll_events()]
+        finally:
+            os.unlink(dev.port)
+            os.close(master)
+            os.close(slave)
+
+
 def test_a_different_device_after_replug_is_refused_and_estopped(board, tmp_path):
     with SerialDevice(board, link_dir=tmp_path) as dev:
         daq = SerialDAQ(port=dev.port, period_s=0.01)

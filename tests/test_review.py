@@ -209,12 +209,19 @@ def test_live_stream_reaches_a_viewer_and_survives_it_going_away(tmp_path):
         for r in block[:300].tolist():
             rec.push(r)
         rec.ift_iteration(1, THETAS[0], COSTS[0], [0, 0, 0], [0, 0, 0])
-        time.sleep(1.0)
-        client = subprocess.Popen([rerun_binary(), "--save", str(tmp_path / "live.rrd"), url],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(3.0)
-        client.send_signal(signal.SIGINT)  # lets it finish the file
-        client.wait(10)
+        expected = len(decimate(block[:300, INDEX["t_s"]], 20.0, float("nan"))[0])
+        live = tmp_path / "live.rrd"
+        deadline = time.monotonic() + 30
+        got = -1
+        while got < expected and time.monotonic() < deadline:
+            # a late-joining viewer gets what the server buffered; on a busy machine the
+            # stream may still be on its way: look again with a new client
+            client = subprocess.Popen([rerun_binary(), "--save", str(live), url],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            time.sleep(2.0)
+            client.send_signal(signal.SIGINT)  # lets it finish the file
+            client.wait(10)
+            got = sample_rows_in_rrd(live) if live.exists() else -1
         server.terminate()  # the viewer side goes away mid-run
         server.wait(10)
         for r in block[300:].tolist():
@@ -227,13 +234,11 @@ def test_live_stream_reaches_a_viewer_and_survives_it_going_away(tmp_path):
                 p.kill()
                 p.wait()
     assert summary["returncode"] == 0 and summary["samples"] == 600  # recording unharmed
-    live = tmp_path / "live.rrd"
     from rerun.chunk import RrdReader
 
     reader = RrdReader(live)
     assert [b.application_id for b in reader.blueprints()] == [APP_ID]
-    expected = len(decimate(block[:300, INDEX["t_s"]], 20.0, float("nan"))[0])
-    assert sample_rows_in_rrd(live) == expected == 60
+    assert got == expected == 60
     assert sum(len(c) for _, c in chunks_with(live, "/ift/iteration",
                                                "rig.IftIteration:message")) == 1
 

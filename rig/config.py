@@ -207,6 +207,9 @@ class TuningConfig:
     experiment_s: float = _f(300.0, "length of one IFT experiment", lo=1.0)
     settle_s: float = _f(500.0, "settling time before each experiment, at least (the first "
                          "of a run: 3 times; the level must also be steady)", lo=0.0)
+    preroll_s: float = _f(60.0, "each IFT experiment starts with this long at r' = 0 on its "
+                          "own seeded noise (the rest baseline; resume reproducibility)",
+                          lo=0.0)
     max_step: float = _f(0.5, "largest relative change of k, T, tau per iteration", lo=0.0,
                          lo_open=True, hi=10.0)
     min_rs_margin: float = _f(0.0, "smallest robust-stability margin allowed on the rig "

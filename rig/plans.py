@@ -72,6 +72,29 @@ class Rig:
         return res.columns[f"pump{self.mv + 1}_cmd_v"]
 
 
+def uniform(cols: dict[str, np.ndarray], h: float) -> dict[str, np.ndarray]:
+    """The record on the full time grid of period h. A period whose exchange failed (a link
+    glitch the loop rode through) has no row; the fits and the IFT need uniform samples:
+    levels are interpolated, everything else (commands, r', dhat) holds its previous value,
+    as the rig did. A record without gaps is returned as it is."""
+    t = cols["t_s"]
+    if len(t) < 2:
+        return cols
+    k = np.round(t / h).astype(np.int64)
+    if k[-1] - k[0] == len(k) - 1:
+        return cols
+    grid = np.arange(k[0], k[-1] + 1)
+    prev = np.searchsorted(k, grid, side="right") - 1
+    out = {}
+    for name, v in cols.items():
+        if name.startswith("level"):
+            out[name] = np.interp(grid.astype(float), k.astype(float), v)
+        else:
+            out[name] = v[prev]
+    out["t_s"] = grid * h
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # Time estimates (for the progress display's "time left")
 
@@ -148,10 +171,8 @@ def fit_step(rig: Rig, res: ExperimentResult) -> dict:
     """FOPDT fit of the recorded step (rig.identify), in deviation from the pre-step hold."""
     from rig import identify as ident
 
-    t = res.columns["t_s"]
-    u = rig.pump_cmd(res)
-    y = rig.level(res)
-    fit = ident.fit_step(t, u, y)
+    c = uniform(res.columns, rig.h)
+    fit = ident.fit_step(c["t_s"], c[f"pump{rig.mv + 1}_cmd_v"], c[f"level{rig.cv + 1}_cm"])
     return _as_model(fit)
 
 
@@ -184,27 +205,36 @@ def _independent(rig: Rig, theta: tuple[float, float, float], u0: float) -> Mude
 
 
 class _Experiment(IndependentLoop):
-    """An IFT experiment continuing its settle phase; reports that phase's baseline."""
+    """An IFT experiment continuing its settle phase: a pre-roll of `n_pre` periods at
+    r' = 0, then r'. The pre-roll runs on the experiment's own seeded noise, so however
+    long the settle phase took (it depends on where the rig came from: after a resume, an
+    empty rig), the controller enters the excitation in the same state, and the baseline
+    the deviations are taken from is measured on it."""
 
-    def __init__(self, settle: IndependentLoop, rig: Rig, r_prime: np.ndarray):
-        super().__init__(settle.ctrl, cv=rig.cv, mv=rig.mv, r_prime=r_prime.tolist(),
-                         fresh=False)
+    def __init__(self, settle: IndependentLoop, rig: Rig, r_prime: np.ndarray, n_pre: int):
+        super().__init__(settle.ctrl, cv=rig.cv, mv=rig.mv,
+                         r_prime=[0.0] * n_pre + r_prime.tolist(), fresh=False)
+        self.n_pre = n_pre
         self.settle_phase = settle
 
     def info(self) -> dict:
-        return self.settle_phase.info()
+        s = self.settle_phase.info()
+        return {"n_pre": self.n_pre, "settled_y": s["y"], "settled_dhat": s["dhat"]}
 
 
-def ift_record(rig: Rig, res: ExperimentResult, u0: float, scale: float):
-    """The ift.Record of one experiment: deviations from the settled baseline."""
+def ift_record(rig: Rig, res: ExperimentResult, u0: float, scale: float, n_pre: int):
+    """The ift.Record of one experiment: after the pre-roll, in deviation from the mean
+    level and dhat over the pre-roll (the loop at rest at y0)."""
     from rig import ift
 
-    c = res.columns
-    yb, db = res.info["y"], res.info["dhat"]
-    r = c["r_prime"]
-    y = rig.level(res) - yb
-    dhat = c["dhat"] - db
-    u = r - dhat  # = (u - u0) + dhat_baseline: u in deviation from its settled value
+    c = uniform(res.columns, rig.h)
+    y_all = c[f"level{rig.cv + 1}_cm"]
+    yb = float(np.mean(y_all[:n_pre])) if n_pre else float(y_all[0])
+    db = float(np.mean(c["dhat"][:n_pre])) if n_pre else float(c["dhat"][0])
+    r = c["r_prime"][n_pre:]
+    y = y_all[n_pre:] - yb
+    dhat = c["dhat"][n_pre:] - db
+    u = r - dhat  # = (u - u0) + dhat_baseline: u in deviation from its value at rest
     return ift.Record(r=r, y=y, u=u, dhat=dhat, scale=scale)
 
 
@@ -312,7 +342,8 @@ def run_ift(rig: Rig, theta0: tuple[float, float, float], u0: float, iterations:
     guards: list[dict] = []
     previous = None
     stopped = ""
-    settled_here = False  # has this process run an IFT experiment yet (see min_s below)
+    attempts: dict[str, int] = {}  # experiments this process has run (see build() below)
+    n_pre = round(tu.preroll_s / rig.h)
     for i in range(1, iterations + 1):
         if i > 1:
             proposed = previous.next_theta
@@ -334,28 +365,29 @@ def run_ift(rig: Rig, theta0: tuple[float, float, float], u0: float, iterations:
             left = remaining_s - ((i - 1) * len(specs) + j - 1) * per_exp
             yield Progress("ift", i, iterations, j, len(specs), remaining_s=left)
             r, scale = reference(rig, spec, records, exc, theta, u0)
-            first = not settled_here
-            settled_here = True
+            key = f"ift/i{i:02d}/{spec.name}"
 
             # The loop does not act on a free response of the model's own dynamics, so what
             # the previous experiment left decays with the plant's time constant: settle at
-            # least settle_s; the first experiment of this process starts from wherever the
-            # rig is (after the identification step, or an empty rig after a resume) and
-            # settles FIRST_SETTLE times as long.
-            min_s = tu.settle_s * (FIRST_SETTLE if first else 1.0)
-
-            def build(theta=theta, r=r, min_s=min_s):
+            # least settle_s. The first experiment this process runs starts from wherever
+            # the rig is (after the identification step, or an empty rig after a resume),
+            # and a retry from a rig a fault has disturbed: those settle FIRST_SETTLE times
+            # as long. build() is called only for experiments really run (not replayed),
+            # once per attempt, so it is where this is known.
+            def build(theta=theta, r=r, key=key):
+                long = not attempts or key in attempts
+                attempts[key] = attempts.get(key, 0) + 1
                 ctrl = _independent(rig, theta, u0)
                 settle = IndependentLoop(ctrl, cv=rig.cv, mv=rig.mv, settle=True,
                                          band=op.settle_band_cm, window_s=op.settle_window_s,
-                                         min_s=min_s)
-                return settle, _Experiment(settle, rig, r)
+                                         min_s=tu.settle_s * (FIRST_SETTLE if long else 1.0))
+                return settle, _Experiment(settle, rig, r, n_pre)
 
-            res = yield Experiment(f"ift/i{i:02d}/{spec.name}", build,
-                                   duration_s=len(r) * rig.h + rig.h,
+            res = yield Experiment(key, build,
+                                   duration_s=(n_pre + len(r)) * rig.h + rig.h,
                                    settle_timeout_s=op.settle_timeout_s,
                                    label=f"IFT iteration {i} {spec.name}", must_finish=True)
-            records[spec.name] = ift_record(rig, res, u0, scale)
+            records[spec.name] = ift_record(rig, res, u0, scale, n_pre)
         step = ift.ift_step(theta, records, h=rig.h, lam=lam, method=tu.method, iteration=i,
                             previous=previous, max_step=tu.max_step)
         d = step.as_dict()
@@ -417,8 +449,9 @@ def evaluate(rig: Rig, u0: float, design: MudeDesign, name: str, *,
                            settle_timeout_s=op.settle_timeout_s,
                            label=f"Table 2 profile, {name} design", must_finish=True,
                            seed_key="evaluate")  # both designs see the same sensor noise
-    c = res.columns
-    return {"iae": iae(c["t_s"], c["setpoint_cm"], rig.level(res), rig.h), "key": res.key}
+    c = uniform(res.columns, rig.h)
+    return {"iae": iae(c["t_s"], c["setpoint_cm"], c[f"level{rig.cv + 1}_cm"], rig.h),
+            "key": res.key, "periods_filled": int(len(c["t_s"]) - len(res.columns["t_s"]))}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -60,12 +60,16 @@ def test_fault_mid_experiment_ends_session_safe_and_reported(tmp_path, fault):
         else:
             board.faults.open_wire.add(cfg.channels.cv_tank - 1)
 
-    hook = InjectAt(index=3, t_s=50.0, inject=inject)  # ift/i01/e2 (after e1, e1b)
+    from rig import ift
+
+    second = ift.plan(cfg.tuning.method)[1].name
+    key = f"ift/i01/{second}"  # the second IFT experiment: index 2, after identify and e1
+    hook = InjectAt(index=2, t_s=150.0, inject=inject)  # after the pre-roll
     d = tmp_path / "s"
     d.mkdir()
     (d / "config.toml").write_text(config.dumps(cfg))
     res = run_session(cfg, d, daq=daq, hook=hook, progress_stream=None)
-    assert hook.done and hook.when == pytest.approx(50.0)
+    assert hook.done and hook.when == pytest.approx(150.0)
 
     # the session ended in the safe state: outputs 0, ESTOP latched by the supervisor
     assert res["completed"] is False and res["status"] == "failed"
@@ -74,18 +78,18 @@ def test_fault_mid_experiment_ends_session_safe_and_reported(tmp_path, fault):
     rule = "float_switch" if fault == "float_switch" else "adc_fault"
     word = "HIGH_LEVEL" if fault == "float_switch" else "ADC_FAULT"
     # what happened and when, in the result, result.json and the report
-    assert "ift/i01/e2" in res["reason"] and word in res["reason"]
-    assert "t = 50.1 s" in res["reason"]  # the period after the injection
+    assert key in res["reason"] and word in res["reason"]
+    assert "t = 150.1 s" in res["reason"]  # the period after the injection
     trips = [e for e in res["events"] if e["kind"] == "trip"]
     assert len(trips) == 1 and trips[0]["rule"] == rule
-    assert trips[0]["step"] == "ift/i01/e2" and trips[0]["t_s"] == pytest.approx(50.1)
+    assert trips[0]["step"] == key and trips[0]["t_s"] == pytest.approx(150.1)
     on_disk = json.loads((d / "result.json").read_text())
     assert on_disk["reason"] == res["reason"] and on_disk["completed"] is False
     report = (d / "report.md").read_text()
     assert "Not completed" in report and res["reason"] in report and rule in report
-    # what was done before the fault is kept: identification and two experiments
+    # what was done before the fault is kept: identification and the first experiment
     state = json.loads((d / "state.json").read_text())
-    assert list(state["completed"]) == ["identify/step", "ift/i01/e1", "ift/i01/e1b"]
+    assert list(state["completed"]) == ["identify/step", "ift/i01/e1"]
     assert res["identified"]["k"] > 0
     # no retries for a hard fault
     assert not [e for e in res["events"] if e["kind"] == "retry"]
@@ -147,3 +151,16 @@ def test_evaluation_profile_and_iae_windows():
     assert got["ld"] == pytest.approx(3.0 * 2990 * h, rel=1e-9)  # samples 401.0..699.9
     assert got["sp2"] == pytest.approx(0.0)
     assert IAE_WINDOWS == {"sp1": (101.0, 400.0), "ld": (401.0, 700.0), "sp2": (701.0, 900.0)}
+
+
+def test_uniform_fills_missing_periods():
+    from rig.plans import uniform
+
+    h = 0.1
+    k = np.array([0, 1, 2, 4, 5, 8])
+    cols = {"t_s": k * h, "level2_cm": k * 1.0, "r_prime": k * 10.0}
+    u = uniform(cols, h)
+    assert np.allclose(u["t_s"], np.arange(9) * h)
+    assert np.allclose(u["level2_cm"], np.arange(9))  # interpolated
+    assert list(u["r_prime"]) == [0, 10, 20, 20, 40, 50, 50, 50, 80]  # held
+    assert uniform({"t_s": np.arange(5) * h, "x": np.ones(5)}, h)["x"] is not None

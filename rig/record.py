@@ -238,6 +238,11 @@ class Recorder:
                     "gradient": [float(x) for x in gradient], "step": [float(x) for x in step],
                     "method": method, "wall_ns": time.time_ns(), "extra": extra})
 
+    def alive(self) -> bool:
+        """Whether the recorder process is still running (a supervisor may check it now
+        and then; pushes into a dead recorder fill the ring, then count as dropped)."""
+        return self._proc is not None and self._proc.poll() is None
+
     def dropped(self) -> int:
         """Rows not recorded because the ring was full (plus events the pipe had no room for)."""
         return (self._ring.dropped() if self._ring else 0) + self._events_dropped

@@ -283,8 +283,13 @@ def test_sigkill_of_the_recorder_loses_at_most_one_second(tmp_path):
         rec.push(row)
         i += 1
         time.sleep(period)
+    assert rec.alive()
     kill_ns = time.time_ns()
     os.kill(rec.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 10
+    while rec.alive() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not rec.alive()
     rec.close()
     path = tmp_path / "run.mcap"
 

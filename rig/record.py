@@ -16,6 +16,9 @@ Usage (the loop, issue 6; the sequencer, issue 7):
             rec.push(row)                 # list of floats ordered as rig.sample.SAMPLE_FIELDS
         rec.ift_iteration(3, theta, cost, gradient, step, method="best")
     rec.dropped()                         # rows the ring had no room for (never blocks)
+    rec.alive()                           # is the recorder process still running?
+    rec.close()                           # drain, finish the file, stop (idempotent);
+                                          # returns {samples, events, ift_iterations, dropped}
 
 Topics: /rig/sample (rig.Sample, one per period, log_time = the row's wall_ns),
 /rig/event (rig.Event), /ift/iteration (rig.IftIteration); schemas in rig/proto/rig.proto.

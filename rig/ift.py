@@ -24,17 +24,33 @@ Methods
   step gamma_i = gamma0 / i (paper section 4.1) with the Gauss-Newton matrix R.
   The noise of e1 appears both in the residual and in the sensitivities, so the expected
   gradient is that of E[J], whose minimiser is biased (bias ~ noise variance / excitation).
-- "best" (default): one more experiment e1b, an independent repeat of e1 with the same
+- "ift": the paper's experiments plus e1b, an independent repeat of e1 with the same
   excitation. Residuals come from e1b, sensitivities from e1 -> e2, e3, so the noise terms
-  are independent and drop out of the expected gradient: E[g] is the gradient of the
-  noise-free cost. The cost is estimated without noise bias as the cross product
-  1/(2N) sum (e1 residual)(e1b residual). Full Gauss-Newton steps (gamma = 1) with a
-  backtracking rule driven by that unbiased cost: if the cost measured at the new theta rose
-  by more than its noise, the step is rejected and halved from the previous theta (no extra
-  experiments needed). Once steps are within the noise, gamma decays like 1/m (stochastic
-  approximation averaging), which lowers the final scatter. "Within the noise" is measured:
-  step_snr = N gn' R gn / (3 sigma^2), with sigma^2 the noise variance seen as the
-  difference of e1 and e1b (about 1 for a pure-noise step); below SNR_AVERAGE it averages.
+  are independent and drop out of the expected gradient. The cost is estimated without
+  noise bias as the cross product 1/(2N) sum (e1 residual)(e1b residual). Full Gauss-Newton
+  steps with backtracking and averaging (below; step_snr against white residual noise,
+  SNR_AVERAGE). Good at the paper's h = 0.01 s; on a high-gain rig (k = 21.5 cm/V) e2 and e3
+  must be scaled down ~40x to keep the level in range, and their noise then swamps the
+  measured sensitivities: the gradient is noise-dominated and it does not converge.
+- "best" (default): experiments e1 and e1b only. The same cost J, minimised through the
+  loop it is measured on: with the controller fixed at the theta the experiments ran with,
+  the records are predicted for an FOPDT plant p by `closed_loop(theta, p, r')` (exact
+  discrete loop), and p is fitted to the mean of e1 and e1b (y and dhat, the same weights as
+  J) by Levenberg-Marquardt in log-parameters (positivity, a trust region). The first LM step
+  from p = theta is the Gauss-Newton step of J with the model's noise-free sensitivities
+  (at p = theta the prediction is (yr, 0), so the residuals are J's); the fit continues on
+  the same data instead of waiting for the next iteration. The regressors are noise-free
+  and r' is independent of the noise, so on an FOPDT plant the fit is unbiased and the
+  noise-free fixed point is the true theta; on other plants the fixed point is the FOPDT
+  model that predicts its own closed-loop experiment best (Examples 2, 3). next_theta is the
+  fit, averaged once the steps are within the noise. The noise of the fit is exact for white
+  sensor noise: covariance s2 A^-1 W'W A^-1 through the loop's noise transfer functions, s2
+  measured from e1 - e1b; step_snr = (GN step)' Cov^-1 (GN step) / 3, about 1 for a
+  pure-noise step, and steps below SNR_AVERAGE_BEST are averaged with gamma = 1/(1 + m).
+  Diagnostics: theta_fit, fit_se (standard errors), fit_iterations, fit_rms.
+- best and ift: if the cost measured at the new theta rose by more than its noise, the
+  step is rejected and halved from the previous theta (no extra experiments); this and the
+  averaging need `previous` (the IftStep before, or its as_dict() after a resume).
 - Both: relative step limit per parameter (`max_step`), positivity, and the pre-experiment
   safeguard `check_theta`.
 
@@ -54,7 +70,9 @@ For the tuning sequencer (how to drive the engine on a real loop):
    `safeguard(theta_prev, theta_proposed, ...)` halves the step until check_theta passes.
 5. `ift_step(theta, records, h=..., lam=..., method=..., iteration=i, previous=step_{i-1})`
    -> `IftStep` (gradient, R, cost, next_theta, accepted, reason, diagnostics). `records`
-   maps experiment names to `Record(r, y, u, dhat=None, scale=1.0)`.
+   maps experiment names to `Record(r, y, u, dhat=None, scale=1.0)`. Pass the previous
+   iteration's step (or its saved as_dict()) as `previous`: without it there is no
+   averaging, and the last fit's noise stays in theta.
 """
 
 from __future__ import annotations

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -184,3 +185,90 @@ def test_check_theta_stability_and_rs_margin():
     th, v = ift.safeguard((0.8, 1.0, 1.0), (1.0, 1.0, 1.0), (1, 1, 1), h=H, max_step=0.1)
     assert v.ok and "halved" in v.reason and th[0] == pytest.approx(0.85)
     assert math.isfinite(v.rs_margin)
+
+
+# ---------------------------------------------------------------------------------------------
+# best method on the coupled-tanks case: h = 0.1 s, k = 21.5 cm/V, rho ~ 0.01
+
+H_RIG = 0.1
+RIG_TRUE = (21.5, 103.0, 1.0)       # the simulated rig's small-signal model
+RIG_START = (19.2, 88.2, 1.745)     # the paper's identified model
+
+
+def _rig_excitation(theta, duration_s=600.0, fast_v=0.35, fast_period_s=6.0, slow_cm=2.0):
+    """A fast square wave (edges a few tau apart: the delay) plus one slow period whose model
+    level swing is slow_cm (the gain), both entered a quarter period in."""
+    n = round(duration_s / H_RIG)
+
+    def quarter(period):
+        q = round(period / 4 / H_RIG)
+        return ift.excitation(1.0, (n + q) * H_RIG, H_RIG, period_s=period)[q: q + n]
+
+    slow = quarter(duration_s)
+    peak = np.max(np.abs(fopdt_response(slow, *theta, H_RIG)))
+    return fast_v * quarter(fast_period_s) + slow * slow_cm / peak
+
+
+def _rig_records(theta, plant_d, rng, noise=0.05):
+    exc = _rig_excitation(theta)
+    recs = {}
+    for spec in ift.plan("best"):
+        y, u, d = independent_loop(*theta, 1.0, plant_d, exc, noise * rng.standard_normal(len(exc)))
+        recs[spec.name] = ift.Record(exc, y, u, d)
+    return recs
+
+
+def test_closed_loop_prediction_equals_the_batch_loop():
+    plant = fopdt(20.0, 95.0, 1.234)
+    r = _rig_excitation(RIG_START, duration_s=200.0)
+    y, u, d = ift.closed_loop(RIG_START, (20.0, 95.0, 1.234), r, h=H_RIG)
+    y2, u2, d2 = independent_loop(*RIG_START, 1.0, plant.discretise(H_RIG), r)
+    assert np.max(np.abs(y - y2)) < 1e-9 and np.max(np.abs(d - d2)) < 1e-9
+
+
+def test_best_fit_noise_is_calibrated_at_the_true_theta():
+    # at the true theta the fitted step is pure noise: step_snr averages about 1 and the
+    # reported standard errors match the scatter of the fits
+    pd = fopdt(*RIG_TRUE).discretise(H_RIG)
+    rng = np.random.default_rng(7)
+    steps = [ift.ift_step(RIG_TRUE, _rig_records(RIG_TRUE, pd, rng), h=H_RIG)
+             for _ in range(12)]
+    snr = np.mean([s.diagnostics["step_snr"] for s in steps])
+    assert 0.4 < snr < 2.0, snr
+    fits = np.array([s.diagnostics["theta_fit"] for s in steps])
+    se = np.mean([s.diagnostics["fit_se"] for s in steps], axis=0)
+    ratio = fits.std(axis=0) / se
+    assert np.all((ratio > 0.4) & (ratio < 2.0)), ratio
+    assert np.all(np.abs(fits.mean(axis=0) / RIG_TRUE - 1) < 0.02)
+
+
+def test_previous_step_from_its_saved_dict_gives_the_same_next_theta():
+    pd = fopdt(*RIG_TRUE).discretise(H_RIG)
+    rng = np.random.default_rng(3)
+    s1 = ift.ift_step(RIG_START, _rig_records(RIG_START, pd, rng), h=H_RIG)
+    recs = _rig_records(s1.next_theta, pd, rng)
+    a = ift.ift_step(s1.next_theta, recs, h=H_RIG, iteration=2, previous=s1)
+    b = ift.ift_step(s1.next_theta, recs, h=H_RIG, iteration=2,
+                     previous=json.loads(json.dumps(s1.as_dict())))
+    assert a.next_theta == b.next_theta and a.converged_count == b.converged_count
+    with pytest.raises(ift.IftError, match="not a saved IFT step"):
+        ift.IftStep.from_dict({"theta": [1, 2, 3]})
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_best_converges_on_the_coupled_tanks_case_with_noise(seed):
+    # the rig case: identified start, noise 0.05 cm, 600 s experiments; 10 iterations reach
+    # the true small-signal model within 3 % per parameter (the measured-sensitivity scheme
+    # "ift" stays about 10 % off in k, T and 75 % in tau here)
+    pd = fopdt(*RIG_TRUE).discretise(H_RIG)
+    rng = np.random.default_rng(seed)
+    theta, prev = RIG_START, None
+    for i in range(1, 11):
+        st = ift.ift_step(theta, _rig_records(theta, pd, rng), h=H_RIG, iteration=i,
+                          previous=prev)
+        v = ift.check_theta(st.next_theta, theta, h=H_RIG, max_step=0.5, theta_prev=theta)
+        assert v.ok, v.reason
+        prev, theta = st, st.next_theta
+    rel = np.abs(np.array(theta) / RIG_TRUE - 1)
+    assert np.all(rel < 0.03), (theta, rel)

@@ -366,6 +366,12 @@ class SerialDAQ(DAQ):
                            f"minimum period {hello.min_period_us} us")
         self._wire_s = wire
         self.request_timeout_s = min(wire + self.latency_s, half)
+        if half - wire < 0.5 * self.latency_s and not self._reconnecting:
+            # less than half the latency allowance is left after the cap: say so once
+            self._event("timeout_capped", f"request timeout capped at half the period "
+                        f"({half * 1e3:g} ms) below wire time + latency allowance "
+                        f"({(wire + self.latency_s) * 1e3:.2f} ms): expect timeouts on a slow "
+                        "adapter; raise the baud rate or the period", wire_ms=wire * 1e3)
         self.exchange_timeout_s = 2.0 * self.request_timeout_s
 
     def _control(self, ftype: int, payload: bytes = b"") -> sc.Frame:

@@ -137,6 +137,10 @@ def test_from_config_and_the_timeout_derivation(dev):
     d = SerialDAQ(port=dev.port, baud=115200, period_s=0.005)
     with pytest.raises(DAQError, match="raise daq.serial.baud or loop.period_s"):
         d.open()
+    # an adapter latency that the half-period cap cuts short is reported on open
+    with SerialDAQ(port=dev.port, period_s=0.01, latency_s=0.016) as d:
+        assert d.request_timeout_s == 0.005
+        assert [e.kind for e in d.poll_events()] == ["timeout_capped"]
 
 
 def test_close_zeroes_the_outputs_and_safe_stop_latches_estop(daq, board):

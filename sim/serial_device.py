@@ -81,6 +81,7 @@ class DeviceStats:
     spoiled: int = 0
     idle_flushes: int = 0
     unplugs: int = 0
+    errors: int = 0  # exceptions while handling input (a bug in the simulation: see last_error)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -104,6 +105,7 @@ class SerialDevice:
         self.poll_s = poll_s
         self.priority = priority
         self.priority_error: str | None = None
+        self.last_error: str | None = None
         self.stats = DeviceStats()
         self.record: collections.deque | None = (
             collections.deque(maxlen=1_000_000) if record else None)
@@ -277,7 +279,11 @@ class SerialDevice:
                     continue
                 self._last_rx = now
                 self.stats.bytes_rx += len(data)
-                self._receive(data)
+                try:
+                    self._receive(data)
+                except Exception as e:  # noqa: BLE001 - a simulated board must not die
+                    self.stats.errors += 1
+                    self.last_error = repr(e)
 
     # ------------------------------------------------------------------ protocol
     def _receive(self, data: bytes) -> None:

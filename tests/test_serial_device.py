@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import random
 import time
 
 import pytest
@@ -263,3 +264,19 @@ def test_free_running_board_follows_the_clock(tmp_path):
         finally:
             c.close()
     assert 0.045 <= (z.t_us - a.t_us) / 1e6 < 0.5
+
+
+def test_garbage_on_the_line_never_stops_the_device(client, dev):
+    rng = random.Random(5)
+    for _ in range(50):
+        junk = bytearray(rng.randbytes(rng.randrange(1, 200)))
+        for _ in range(rng.randrange(3)):  # false starts
+            i = rng.randrange(len(junk) + 1)
+            junk[i:i] = b"\xa5\x5a" + bytes([rng.randrange(256)])
+        client.send_raw(bytes(junk))
+    time.sleep(0.05)  # let the idle flush discard any partial frame
+    client.ser.reset_input_buffer()  # NACKs for the false starts that completed
+    client.dec = sc.FrameDecoder()
+    f = client.req(sc.HELLO, 200)
+    assert f is not None and f.type == sc.HELLO | sc.ANSWER and f.seq == 200
+    assert dev.stats.errors == 0

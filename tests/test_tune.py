@@ -164,3 +164,57 @@ def test_uniform_fills_missing_periods():
     assert np.allclose(u["level2_cm"], np.arange(9))  # interpolated
     assert list(u["r_prime"]) == [0, 10, 20, 20, 40, 50, 50, 50, 80]  # held
     assert uniform({"t_s": np.arange(5) * h, "x": np.ones(5)}, h)["x"] is not None
+
+
+DEV = {"tuning.iterations": 2}
+# theta_final's spread over sensor-noise seeds on the sim backend with DEV (seeds 1-4:
+# k 21.35-21.67, T 102.1-103.9, tau 1.084-1.112, i.e. about +-0.8 %, +-0.9 %, +-1.3 %):
+# another backend, whose noise is an independent sequence, must land within about
+# three times that.
+WITHIN_NOISE = (0.03, 0.03, 0.04)
+
+
+@pytest.fixture(scope="module")
+def sim_theta(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sim") / "s"
+    cfg = config.override(config.Config(), DEV)
+    return run_session(cfg, d, progress_stream=None)["theta_final"]
+
+
+def _device_board(cfg):
+    from sim.board import SensorModel, TankDAQBoard
+    from sim.tanks import CoupledTanks
+
+    return TankDAQBoard(CoupledTanks.from_config(cfg), lockstep_period_s=cfg.loop.period_s,
+                        seed=cfg.daq.sim.seed, sensor=SensorModel(noise_cm=cfg.plant.noise_cm))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["serial", "can"])
+def test_same_session_over_simulated_serial_and_can_devices(tmp_path, backend, sim_theta):
+    from sim.can_node import CanNode
+    from sim.serial_device import SerialDevice
+
+    base = config.override(config.Config(), DEV)
+    board = _device_board(base)
+    if backend == "serial":
+        dev = SerialDevice(board, tmp_path).start()
+        cfg = config.override(base, {"daq.backend": "serial", "daq.serial.port": dev.port})
+    else:
+        ch = f"tune-test-{tmp_path.name}"
+        dev = CanNode(board, channel=ch).start()
+        cfg = config.override(base, {"daq.backend": "can", "daq.can.interface": "virtual",
+                                     "daq.can.channel": ch})
+    try:
+        # lock-step device: virtual time; its board is served from this process, so the
+        # sequencer can seed its noise per experiment too
+        res = run_session(cfg, tmp_path / "s", virtual=True, reseed=board.reseed,
+                          progress_stream=None)
+    finally:
+        dev.stop()
+    assert res["completed"], res["reason"]
+    for a, b, tol in zip(res["theta_final"], sim_theta, WITHIN_NOISE, strict=True):
+        assert a == pytest.approx(b, rel=tol), (backend, res["theta_final"], sim_theta)
+    o, t = res["designs"]["original"]["iae"], res["designs"]["tuned"]["iae"]
+    assert t["sp1"] < o["sp1"]
+    assert board.applied == [0, 0]  # the session left the pumps at 0

@@ -22,7 +22,9 @@ API
   `.port` is the pty's own path and changes on replug.
 - `.unplug()` closes the pty (the host sees the port vanish); `.replug()` creates a new one.
   Setting `board.faults.unplugged` does the same from any thread (the poll thread notices).
-- `.stats` (DeviceStats): what the device received, answered and injected.
+- `.stats` (DeviceStats): what the device received, answered and injected; `.stats.spoiled`
+  counts the requests an injected fault made fail on the host (each costs it one attempt).
+  `.stats.errors` / `.last_error`: exceptions while handling input (the device keeps going).
 - `.record`: with `record=True`, every EXCHANGE answer as sent *before* any injected
   corruption, as (t_us, ai, status, ao_applied) tuples, for checking what a host received.
 
@@ -31,16 +33,19 @@ Fault injection (per request, from `board.faults`, read live so it can change wh
 the answer is corrupted), `late_s` (answer that much later), `unplugged`. On top, per byte:
 `byte_error_rate` corrupts each byte of an answer with that probability and
 `request_error_rate` each byte of a request (the device then sees line noise: it answers
-NACK 1 or nothing, as a real board would). Request corruption is applied per complete
-request frame, so bytes a host sends outside frames are dropped while it is on.
+NACK 1 or nothing, as a real board would); both are attributes that may change while
+running. Request corruption is applied per complete request frame, so bytes a host sends
+outside frames are dropped while it is on.
 
 Like most UART firmware, the device discards a partial frame when the line stays idle for
 `idle_flush_s` (default 2 ms): a corrupted LEN cannot make it swallow the host's next request.
 A background thread calls `board.poll()` every `poll_s` (10 ms) so the watchdog zeroes the
 pumps even when the host has died and nothing arrives.
 
-`priority > 0` runs the serving thread SCHED_FIFO at that priority when the OS allows it
-(`.priority_error` says why not), so that a loaded host does not make the "board" late.
+`priority > 0` runs the device's threads SCHED_FIFO at that priority when the OS allows it
+(`.priority_error` says why not), so that a loaded host does not make the "board" late. The
+kernel hands pty bytes over in a worker thread of normal priority, though: on a host whose
+cores are saturated a pty round trip can still take 10 ms or more now and then.
 
 `nack_locked_outputs=True` models a firmware variant that refuses (NACK 5) an EXCHANGE asking
 non-zero outputs while WDT_TRIPPED or ESTOP is latched, instead of applying 0 and answering.

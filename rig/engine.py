@@ -338,9 +338,10 @@ class Engine:
             settle, policy = exp.build()
             wall0 = time.monotonic()
             settle_s = 0.0
+            settle_timing: dict = {}
             if settle is not None:
                 out = self._run(settle, exp.settle_timeout_s, index, f"{exp.key} settle", None)
-                settle_s = out.t_end_s
+                settle_s, settle_timing = out.t_end_s, out.timing
                 if out.fault == "transient":
                     last_reason = out.reason
                     self._retry(exp, attempt, attempts, out)
@@ -361,7 +362,7 @@ class Engine:
                 "index": index, "attempts": attempt, "n_periods": out.n_periods,
                 "t_s": out.t_end_s, "settle_s": settle_s, "reason": out.reason,
                 "wall_s": time.monotonic() - wall0, "info": info, "seed": seed,
-                "timing": out.timing,
+                "timing": out.timing, "settle_timing": settle_timing,
             }
             summary["file"] = self.store.save_columns(exp.key, out.columns)
             self.state.completed[exp.key] = summary
@@ -501,15 +502,17 @@ class LoopRunner:
                           reason=res.reason, columns=res.columns, fault=fault,
                           interrupted=interrupted, n_periods=res.n_periods, t_end_s=t_end,
                           events=res.events, timing=res.timing,
-                          t_fault_s=float(res.trip["t_s"]) if res.trip else math.nan)
+                          t_fault_s=_fault_time(res, t))
 
     def recover(self) -> None:
+        """Before a retry: clear the latched faults (the trip's ESTOP); if the link itself
+        went, reconnect once (the next attempt shows whether it holds)."""
         from drivers.base import DAQError
 
         try:
             self.daq.clear_faults()
         except DAQError:
-            try:  # the link itself went: reconnect once, the next attempt shows if it holds
+            try:
                 self.daq.close()
                 self.daq.open()
                 self.daq.clear_faults()
@@ -524,6 +527,16 @@ class LoopRunner:
         with contextlib.suppress(Exception):
             self.loop.close()
         self.daq.safe_stop()  # outputs 0 again and ESTOP latched
+
+
+def _fault_time(res: Any, t: np.ndarray) -> float:
+    """When a run's fault happened: the trip's time, or for an error the period it broke
+    (the last one recorded)."""
+    if res.trip:
+        return float(res.trip["t_s"])
+    if res.reason.startswith("error") and len(t):
+        return float(t[-1])
+    return math.nan
 
 
 def reseed_noise(daq: Any, seed: int) -> bool:

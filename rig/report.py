@@ -69,18 +69,27 @@ def build_result(session_dir: Path, state: SessionState) -> dict:
 
 
 def timing_table(state: SessionState) -> dict:
-    """Loop timing over the completed experiments: worst and median per figure."""
+    """Loop timing over the completed experiments (their settle and experiment runs):
+    per run, and the totals and worst figures."""
     rows = []
     for key, s in state.completed.items():
-        t = s.get("timing") or {}
-        if not t:
-            continue
-        rows.append({"step": key, "cycles": t.get("cycles", 0), "missed": t.get("missed", 0),
-                     "lateness_us": t.get("lateness_us", {}), "compute_us": t.get("compute_us", {}),
-                     "rtt_us": t.get("rtt_us", {}), "dropped": t.get("dropped", 0),
-                     "link_errors": t.get("link_errors", 0), "wall_s": s.get("wall_s", 0.0),
-                     "attempts": s.get("attempts", 1)})
+        for phase, t in (("settle", s.get("settle_timing") or {}),
+                         ("experiment", s.get("timing") or {})):
+            if t:
+                rows.append(_timing_row(key, phase, t, s))
+    return _timing_totals(rows)
 
+
+def _timing_row(key: str, phase: str, t: dict, s: dict) -> dict:
+    return {"step": key, "phase": phase, "cycles": t.get("cycles", 0),
+            "missed": t.get("missed", 0), "lateness_us": t.get("lateness_us", {}),
+            "compute_us": t.get("compute_us", {}), "rtt_us": t.get("rtt_us", {}),
+            "dropped": t.get("dropped", 0), "link_errors": t.get("link_errors", 0),
+            "wall_s": s.get("wall_s", 0.0) if phase == "experiment" else 0.0,
+            "attempts": s.get("attempts", 1)}
+
+
+def _timing_totals(rows: list[dict]) -> dict:
     def worst(field: str, q: str) -> float:
         xs = [r[field].get(q, math.nan) for r in rows if r[field]]
         xs = [x for x in xs if isinstance(x, int | float) and math.isfinite(x)]
@@ -243,7 +252,7 @@ def markdown(result: dict, files: dict[str, str]) -> str:
         L.append(f"Method `{ift['method']}`, {len(steps)} of {ift['iterations_planned']} "
                  "iterations.")
         L.append("")
-        L.append("| iteration | k | T | tau | cost J | accepted | step |")
+        L.append("| iteration | k | T | tau | cost J (unbiased estimate) | accepted | step |")
         L.append("|---|---|---|---|---|---|---|")
         th = result["theta"]
         L.append(f"| 0 (identified) | {_f(th[0][0])} | {_f(th[0][1])} | {_f(th[0][2])} | | | |")
@@ -254,7 +263,8 @@ def markdown(result: dict, files: dict[str, str]) -> str:
                      f"{s['reason']} |")
         L.append("")
         L.append("Row i gives the model after iteration i; its cost J is that of the model "
-                 "the iteration's experiments ran with.")
+                 "the iteration's experiments ran with (estimated without the noise bias, so "
+                 "it can come out slightly negative near the optimum).")
         if "theta" in files:
             L.append(f"\n![theta per iteration]({files['theta']})")
         for g in ift.get("safeguards", []):

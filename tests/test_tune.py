@@ -218,3 +218,51 @@ def test_same_session_over_simulated_serial_and_can_devices(tmp_path, backend, s
     o, t = res["designs"]["original"]["iae"], res["designs"]["tuned"]["iae"]
     assert t["sp1"] < o["sp1"]
     assert board.applied == [0, 0]  # the session left the pumps at 0
+
+
+class SilentAt(InjectAt):
+    """Raise DeviceSilent from inside the loop at the given experiment time, `times` times
+    (once per attempt): what the loop sees when the device stops answering."""
+
+    def __init__(self, index: int, t_s: float, times: int):
+        super().__init__(index, t_s, inject=None)
+        self.times = times
+        self.raised = 0
+
+    def __call__(self, row):
+        from drivers.base import DeviceSilent
+
+        if row[INDEX["experiment"]] != self.index or self.raised >= self.times:
+            return
+        if row[INDEX["t_s"]] == 0.0:
+            self.runs += 1
+        if self.runs % 2 == 0 and row[INDEX["t_s"]] >= self.t_s:  # experiment phases
+            self.raised += 1
+            raise DeviceSilent("no answer within 5 ms (injected)")
+
+
+def test_transient_fault_is_retried_and_the_session_completes(tmp_path):
+    cfg = short_cfg()
+    daq = SimDAQ.from_config(cfg)
+    hook = SilentAt(index=1, t_s=100.0, times=1)  # ift/i01/e1
+    res = run_session(cfg, tmp_path / "s", daq=daq, hook=hook, progress_stream=None)
+    assert hook.raised == 1
+    assert res["completed"], res["reason"]
+    state = json.loads((tmp_path / "s" / "state.json").read_text())
+    assert state["completed"]["ift/i01/e1"]["attempts"] == 2
+    retries = [e for e in res["events"] if e["kind"] == "retry"]
+    assert len(retries) == 1 and "DeviceSilent" in retries[0]["message"]
+    assert retries[0]["step"] == "ift/i01/e1" and retries[0]["t_s"] == pytest.approx(100.0)
+    assert "retry" in (tmp_path / "s" / "report.md").read_text()
+    assert daq.board.applied == [0, 0]
+
+
+def test_repeated_transient_faults_end_the_session_safe(tmp_path):
+    cfg = short_cfg(**{"tuning.retries": 1})
+    daq = SimDAQ.from_config(cfg)
+    hook = SilentAt(index=1, t_s=100.0, times=99)
+    res = run_session(cfg, tmp_path / "s", daq=daq, hook=hook, progress_stream=None)
+    assert hook.raised == 2  # the attempt and its one retry
+    assert not res["completed"] and res["status"] == "failed"
+    assert "2 attempts failed" in res["reason"] and "DeviceSilent" in res["reason"]
+    assert daq.board.applied == [0, 0] and daq.board.latched & Status.ESTOP

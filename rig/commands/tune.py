@@ -185,6 +185,6 @@ def run(args: argparse.Namespace) -> int:
                          iterations=args.iterations, progress_stream=stream,
                          config_text=text)
     emit(args, result, summary_text(result))
-    if not result["completed"]:
-        return 1
-    return 0
+    if result["status"] == "interrupted":
+        return 130
+    return 0 if result["completed"] else 1

@@ -90,7 +90,7 @@ def run_session(cfg: Any, session_dir: str | Path, *, resume: bool = False,
     if daq is None:
         daq = daq_from_config(cfg, realtime=not virtual)
     info = daq.open()
-    progress = ProgressDisplay(progress_stream)
+    progress = ProgressDisplay(progress_stream, every_s=2.0 if virtual else 30.0)
     name = command if not resume else f"{command}_resume{state.resumes}"
     plan = plans.tune(cfg, n) if command == "tune" else plans.identify(plans.Rig.from_config(cfg))
     rec = None
@@ -167,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.commands.common import config_source_text, create_session, emit, resolve_config
     from rig.errors import RigError
     from rig.session import Session
+    from rig.state import StateStore
 
     if args.resume:
         session = Session.open(args.resume)
@@ -179,6 +180,9 @@ def run(args: argparse.Namespace) -> int:
         text = config_source_text(args)
     virtual = not args.realtime and (cfg.daq.backend == "sim" or args.lockstep)
     if not args.resume:
+        if args.out and StateStore(args.out).exists():  # before anything is written there
+            raise RigError(f"{args.out}: already holds a tuning session; continue it with "
+                           f"rig tune --resume {args.out}")
         session = create_session(args, cfg, "tune")
     stream = None if args.quiet else sys.stderr
     result = run_session(cfg, session.dir, resume=bool(args.resume), virtual=virtual,

@@ -166,12 +166,12 @@ def test_uniform_fills_missing_periods():
     assert uniform({"t_s": np.arange(5) * h, "x": np.ones(5)}, h)["x"] is not None
 
 
-DEV = {"tuning.iterations": 2}
-# theta_final's spread over sensor-noise seeds on the sim backend with DEV (seeds 1-4:
-# k 21.35-21.67, T 102.1-103.9, tau 1.084-1.112, i.e. about +-0.8 %, +-0.9 %, +-1.3 %):
-# another backend, whose noise is an independent sequence, must land within about
-# three times that.
-WITHIN_NOISE = (0.03, 0.03, 0.04)
+DEV = {"tuning.iterations": 1}
+# theta_final's spread over sensor-noise seeds on the sim backend with DEV (seeds 1-5:
+# k 21.54-21.69, T 103.2-104.2, tau 1.090-1.108, i.e. about +-0.4 %, +-0.5 %, +-0.8 %):
+# another backend, whose noise is an independent sequence, must land within about three
+# times that.
+WITHIN_NOISE = (0.015, 0.015, 0.025)
 
 
 @pytest.fixture(scope="module")

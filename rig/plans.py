@@ -11,13 +11,18 @@ loop, safety, retries and checkpoints. Operating point: the controlled level y0 
   window. Open-loop step of step_v from u0, recorded until settled; FOPDT fit
   (rig.identify). The fitted delay includes the loop's one-period computational delay.
 - ift: tuning.iterations iterations of the experiments of rig.ift.plan(method), each on the
-  independent MUDE loop around (y0, u0) with the current theta; before each experiment the
-  loop regulates at y0 (r' = 0) until steady and at least settle_s; the signals are taken
-  as deviations from that steady baseline. r' of e1 (and e1b): the designed square wave with
-  amplitude excitation_cm / k (the loop's DC gain from r' to y is k); r' of e2, e3 from e1's
-  record, scaled down to the same peak (rig.ift undoes the scale). Before the experiments of
-  a new theta, rig.ift.safeguard (stability with the best-known plant, robust-stability
-  margin, step limit).
+  independent MUDE loop around (y0, u0) with the current theta. Before each experiment the
+  loop regulates at y0 (r' = 0) until steady and at least settle_s (the loop does not act on
+  a free response of the model's dynamics, so what came before decays with the plant's own
+  time constant; the first experiment a process runs, and a retry, settle 3 times as long);
+  then a pre-roll of preroll_s at r' = 0 on the experiment's own seeded noise, whose mean
+  level and dhat are the baseline the deviation signals are taken from; then r'. r' of e1
+  (and e1b): a fast zero-mean pulse train (its edges show the delay) plus one slow square
+  period (shows the gain), sized by the model's predicted level deviation and kept inside
+  the pump's headroom below u0 (see excitation()). r' of e2, e3 (paper and ift methods)
+  from e1's record, scaled (rig.ift undoes the scale). Before the experiments of a new
+  theta, rig.ift.safeguard (stability with the best-known plant, robust-stability margin,
+  step limit).
 - design: beta from the Mst target, Tm = tau, for the identified model ("original") and the
   tuned one ("tuned").
 - evaluate: the Table 2 profile on the full loop for both designs; IAE per window.
@@ -67,9 +72,6 @@ class Rig:
 
     def level(self, res: ExperimentResult) -> np.ndarray:
         return res.columns[f"level{self.cv + 1}_cm"]
-
-    def pump_cmd(self, res: ExperimentResult) -> np.ndarray:
-        return res.columns[f"pump{self.mv + 1}_cmd_v"]
 
 
 def uniform(cols: dict[str, np.ndarray], h: float) -> dict[str, np.ndarray]:

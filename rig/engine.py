@@ -177,9 +177,11 @@ class ProgressDisplay:
     A small thread prints it, so the control thread only bumps counters.
     """
 
-    def __init__(self, stream: TextIO | None = sys.stderr, every_s: float = 2.0):
+    def __init__(self, stream: TextIO | None = sys.stderr, every_s: float = 2.0,
+                 prefix: str = "rig tune"):
         self.stream = stream
         self.every_s = every_s
+        self.prefix = prefix
         self.where = Progress("start")
         self.run_name = ""
         self.run_t_s = 0.0  # experiment time of the run in progress (set by the runner's sink)
@@ -222,7 +224,7 @@ class ProgressDisplay:
             if done > 0 and wall > 0:
                 text += f" (~{max(left, 0.0) * wall / done:.0f} s wall)"
             parts.append(text)
-        return "rig tune: " + " | ".join(parts)
+        return f"{self.prefix}: " + " | ".join(parts)
 
     def show(self) -> None:
         if self.stream is None:

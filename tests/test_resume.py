@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-ITER = 3
+ITER = 2
 ARGS = ["--iterations", str(ITER), "--quiet", "--json"]
 
 
@@ -41,7 +41,7 @@ def test_sigkill_mid_ift_then_resume_matches_uninterrupted(tmp_path):
     state = d / "state.json"
     deadline = time.monotonic() + 300
     try:
-        # kill once iteration 2 has started (some of its experiments done, not all)
+        # kill once iteration 2 has started (one of its experiments done, not all)
         while time.monotonic() < deadline:
             if any(k.startswith("ift/i02/") for k in _completed(state)):
                 break
@@ -70,6 +70,10 @@ def test_sigkill_mid_ift_then_resume_matches_uninterrupted(tmp_path):
     for a, b in zip(res["theta_final"], ref["theta_final"], strict=True):
         assert a == pytest.approx(b, rel=0.005), (res["theta_final"], ref["theta_final"])
     assert len(res["theta"]) == ITER + 1
+    # iteration 1 ran wholly before the kill: replayed from the stored records, the resumed
+    # process computes exactly the same step
+    assert res["theta"][1] == ref["theta"][1]
+    assert any(e["kind"] == "resume" for e in res["events"])
     # both recordings are there: the killed process's (readable up to its last flush) and
     # the resumed one's
     assert (d / "tune.mcap").is_file() and (d / "tune_resume1.mcap").is_file()

@@ -90,7 +90,14 @@ def run_session(cfg: Any, session_dir: str | Path, *, resume: bool = False,
     if daq is None:
         daq = daq_from_config(cfg, realtime=not virtual)
     info = daq.open()
-    progress = ProgressDisplay(progress_stream, every_s=2.0 if virtual else 30.0)
+    if resume:
+        # resuming is the operator's word that the rig is fit again: clear what the end of
+        # the previous run latched (its ESTOP); the supervisor still trips on what remains
+        status = daq.clear_faults()
+        state.events.append({"kind": "resume", "message": "session resumed; latched device "
+                             "faults cleared", "status": int(status), "utc": _utc()})
+    progress = ProgressDisplay(progress_stream, every_s=2.0 if virtual else 30.0,
+                               prefix=f"rig {command}")
     name = command if not resume else f"{command}_resume{state.resumes}"
     plan = plans.tune(cfg, n) if command == "tune" else plans.identify(plans.Rig.from_config(cfg))
     rec = None
@@ -131,6 +138,12 @@ def run_session(cfg: Any, session_dir: str | Path, *, resume: bool = False,
     if command != "tune":
         return {"state": state}
     return report.write(d, cfg, state)
+
+
+def _utc() -> str:
+    import time
+
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
 
 def _record_save(rec: Any, key: str, value: Any) -> None:

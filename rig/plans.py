@@ -107,13 +107,19 @@ def experiments_per_iteration(cfg: Any) -> int:
     return len(ift.plan(cfg.tuning.method))
 
 
+def experiment_estimate_s(cfg: Any) -> float:
+    """Rough rig time of one IFT experiment: minimum settle, pre-roll, excitation."""
+    t = cfg.tuning
+    return max(t.settle_s, cfg.operating_point.settle_window_s) + t.preroll_s + t.experiment_s
+
+
 def estimate_s(cfg: Any, iterations: int) -> dict[str, float]:
-    """Rough rig time of each phase (settling taken at its minimum plus a window)."""
+    """Rough rig time of each phase (settling taken at its minimum), for "time left"."""
     op, t = cfg.operating_point, cfg.tuning
     settle = max(t.settle_s, op.settle_window_s)
-    exp = settle + t.experiment_s
+    n = iterations * experiments_per_iteration(cfg)
     return {"identify": 600.0 + 2.5 * op.settle_window_s + 500.0,
-            "ift": iterations * experiments_per_iteration(cfg) * exp,
+            "ift": n * experiment_estimate_s(cfg) + (FIRST_SETTLE - 1) * settle * (n > 0),
             "evaluate": 2 * (settle + PROFILE["t_end"])}
 
 
@@ -337,7 +343,7 @@ def run_ift(rig: Rig, theta0: tuple[float, float, float], u0: float, iterations:
     tu, op = cfg.tuning, cfg.operating_point
     lam = cfg.controller.lam
     specs = ift.plan(tu.method)
-    per_exp = max(tu.settle_s, op.settle_window_s) + tu.experiment_s
+    per_exp = experiment_estimate_s(cfg)
     theta = tuple(float(x) for x in theta0)
     thetas = [list(theta)]
     steps: list[dict] = []

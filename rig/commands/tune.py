@@ -101,6 +101,7 @@ def run_session(cfg: Any, session_dir: str | Path, *, resume: bool = False,
     name = command if not resume else f"{command}_resume{state.resumes}"
     plan = plans.tune(cfg, n) if command == "tune" else plans.identify(plans.Rig.from_config(cfg))
     rec = None
+    restore_sigterm = _sigterm_as_interrupt()
     try:
         rec = Recorder.start(d, name, cfg=cfg, device=info, live=cfg.record.live,
                              live_url=cfg.record.live_url, config_text=config_text)
@@ -135,9 +136,26 @@ def run_session(cfg: Any, session_dir: str | Path, *, resume: bool = False,
         finally:
             daq.close()
             store.save(state)
+            restore_sigterm()
     if command != "tune":
         return {"state": state}
     return report.write(d, cfg, state)
+
+
+def _sigterm_as_interrupt():
+    """Between loop runs (the loop has its own handler), SIGTERM ends the session like
+    Ctrl-C: safely, state saved, resumable. Returns the undo (main thread only)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, old)
 
 
 def _utc() -> str:

@@ -1,0 +1,395 @@
+"""Interoperability: our drivers against a TankDAQ built by someone else from the specs.
+
+tests/thirdparty_tankdaq.py was written from specs/tankdaq-serial.md and specs/tankdaq-can.md
+alone (its own CRCs, framing, status logic, watchdog, NMT/heartbeat) and makes the choices
+the specs leave open differently from sim/. The drivers (drivers/serial.py SerialDAQ,
+drivers/can.py CanDAQ) must work with it unchanged: every value they return is checked
+against what that device sampled.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+import thirdparty_tankdaq as tp  # noqa: E402
+
+from drivers.base import DAQError, DeviceNack, Status  # noqa: E402
+from drivers.can import CanDAQ  # noqa: E402
+from drivers.serial import SerialDAQ  # noqa: E402
+
+# The device answers in 0.4 ms; the extra latency budget only keeps a loaded 2-core CI machine
+# from turning a descheduled thread into a timeout.
+LATENCY_S = 0.02
+
+
+def test_third_party_crcs_match_the_spec_check_values():
+    assert tp.crc16_ccitt_false(b"123456789") == 0x29B1
+    assert tp.crc8_sae_j1850(b"123456789") == 0x4B
+
+
+# ---------------------------------------------------------------------------------------------
+# Serial
+
+
+@pytest.fixture
+def sdev():
+    with tp.SerialTankDAQ() as dev:
+        yield dev
+
+
+def open_serial(dev: tp.SerialTankDAQ, **kw) -> SerialDAQ:
+    kw.setdefault("period_s", 0.1)
+    kw.setdefault("latency_s", LATENCY_S)
+    daq = SerialDAQ(port=dev.path, **kw)
+    daq.open()
+    return daq
+
+
+def test_serial_open_identifies_the_device_and_sets_its_watchdog(sdev):
+    daq = open_serial(sdev, watchdog_ms=300)
+    try:
+        info = daq.describe()
+        assert (info.proto, info.fw_version, info.device_id) == (1, 0x0307, 0x7A11C0DE)
+        assert (info.n_ai, info.n_ao, info.adc_bits, info.dac_bits) == (4, 2, 12, 12)
+        assert info.min_period_us == 2500
+        types = [t for t, _, _ in sdev.received]
+        assert types[0] == tp.HELLO
+        assert (tp.SET_WATCHDOG, (300).to_bytes(2, "little")) in [
+            (t, p) for t, _, p in sdev.received]
+        assert sdev.board.wdt_ms == 300
+        seqs = [s for _, s, _ in sdev.received]
+        assert len(set(seqs)) == len(seqs)  # every request its own SEQ
+    finally:
+        daq.close()
+
+
+def test_serial_exchanges_return_what_the_device_sampled_across_its_clock_wrap():
+    # this board's t_us wraps 0.25 s after power-up, in the middle of the run
+    with tp.SerialTankDAQ(clock_start_us=2**32 - 250_000) as sdev:
+        exchanges_across_the_wrap(sdev)
+
+
+def exchanges_across_the_wrap(sdev: tp.SerialTankDAQ) -> None:
+    daq = open_serial(sdev)
+    try:
+        readings = []
+        for k in range(300):
+            ao = ((k * 37) % 4096, 4095 - (k * 11) % 4096)
+            r = daq.exchange(ao)
+            readings.append((ao, r, daq.last_answer.t_us))
+            if k % 50 == 0:
+                time.sleep(0.03)  # spread the run over the wrap
+        by_clock = {s.clock: s for s in sdev.log}
+        for ao, r, t_us in readings:
+            s = by_clock[t_us]  # the device sampled this very answer
+            assert s.asked == ao
+            assert r.ai == s.ai
+            assert r.status == s.status == 0
+            assert r.ao_applied == s.ao_applied == ao
+        # the sensors really vary, so equality above is not luck
+        assert len({r.ai[0] for _, r, _ in readings}) > 5
+        # the device clock wrapped during the run; the driver's clock did not jump
+        clocks = [t for _, _, t in readings]
+        assert any(b < a for a, b in zip(clocks, clocks[1:], strict=False))
+        times = [r.t_device_s for _, r, _ in readings]
+        for (a, b), (ta, tb) in zip(zip(clocks, clocks[1:], strict=False),
+                                    zip(times, times[1:], strict=False), strict=True):
+            assert tb - ta == pytest.approx(((b - a) % 2**32) / 1e6, abs=1e-9)
+            assert tb > ta
+    finally:
+        daq.close()
+
+
+def test_serial_high_level_float_switch_zeroes_the_pumps(sdev):
+    daq = open_serial(sdev)
+    try:
+        assert daq.exchange((1500, 1500)).status == 0
+        sdev.board.tanks.pinned[2] = 28.4  # tank 3 near overflow
+        time.sleep(0.01)
+        r = daq.exchange((1500, 1500))
+        assert Status.names(r.status) == ["HIGH_LEVEL", "OUTPUT_CLAMPED"]
+        assert r.ao_applied == (0, 0) == sdev.log[-1].ao_applied
+        assert r.ai == sdev.log[-1].ai
+        r = daq.exchange((0, 0))  # asked what is applied: nothing clamped
+        assert Status.names(r.status) == ["HIGH_LEVEL"]
+        sdev.board.tanks.pinned[2] = 27.8  # hysteresis: the switch is still up
+        time.sleep(0.01)
+        assert daq.exchange((800, 0)).status == Status.HIGH_LEVEL | Status.OUTPUT_CLAMPED
+        sdev.board.tanks.pinned[2] = 20.0
+        time.sleep(0.01)
+        r = daq.exchange((800, 0))
+        assert (r.status, r.ao_applied) == (0, (800, 0))
+    finally:
+        daq.close()
+
+
+@pytest.mark.parametrize("counts", [tp.OPEN_WIRE, tp.SHORTED])
+def test_serial_adc_fault_is_reported_with_the_raw_counts(sdev, counts):
+    daq = open_serial(sdev)
+    try:
+        sdev.board.adc_faults[1] = counts
+        r = daq.exchange((600, 700))
+        assert Status.names(r.status) == ["ADC_FAULT"]
+        assert r.ai[1] == counts and r.ai == sdev.log[-1].ai
+        assert r.ao_applied == (600, 700)  # a sensor fault does not stop the pumps
+        sdev.board.adc_faults.clear()
+        assert daq.exchange((600, 700)).status == 0
+    finally:
+        daq.close()
+
+
+def test_serial_estop_latches_until_clear_faults(sdev):
+    daq = open_serial(sdev)
+    try:
+        daq.exchange((2000, 1000))
+        st = daq.estop()
+        # the pumps were asked to run and now are not: this board says OUTPUT_CLAMPED too
+        assert Status.names(st) == ["ESTOP", "OUTPUT_CLAMPED"]
+        assert sdev.board.applied() == (0, 0)
+        for _ in range(3):
+            r = daq.exchange((2000, 1000))
+            assert Status.names(r.status) == ["ESTOP", "OUTPUT_CLAMPED"]
+            assert r.ao_applied == (0, 0)
+        assert daq.clear_faults() == 0
+        r = daq.exchange((2000, 1000))
+        assert (r.status, r.ao_applied) == (0, (2000, 1000))
+    finally:
+        daq.close()
+
+
+def test_serial_watchdog_trips_when_the_host_stops(sdev):
+    daq = open_serial(sdev, watchdog_ms=80)
+    try:
+        daq.exchange((1200, 900))
+        assert sdev.board.applied() == (1200, 900)
+        time.sleep(0.25)  # the host goes quiet
+        with sdev.board.lock:  # the device tripped on its own, without any request
+            assert sdev.board.latched == tp.WDT_TRIPPED
+            assert sdev.board.applied() == (0, 0)
+        r = daq.exchange((1200, 900))
+        assert Status.names(r.status) == ["WDT_TRIPPED", "OUTPUT_CLAMPED"]
+        assert r.ao_applied == (0, 0)
+        rep = daq.read_status()
+        assert (rep.status & Status.WDT_TRIPPED, rep.wdt_trips) == (Status.WDT_TRIPPED, 1)
+        assert "watchdog_tripped" in [e.kind for e in daq.poll_events()]
+        assert daq.clear_faults() == 0
+        assert daq.exchange((1200, 900)).ao_applied == (1200, 900)
+    finally:
+        daq.close()
+
+
+def test_serial_dac_over_4095_is_a_clear_error_and_changes_nothing(sdev):
+    daq = open_serial(sdev)
+    try:
+        daq.exchange((300, 400))
+        with pytest.raises(DeviceNack) as e:
+            daq.exchange((4096, 0))
+        assert e.value.code == 4
+        assert "NACK 4" in str(e.value) and "out of range" in str(e.value)
+        assert sdev.nacks_sent[-1][1] == tp.NACK_RANGE
+        assert sdev.board.asked == (300, 400)  # "changes nothing"
+        r = daq.exchange((300, 400))
+        assert (r.status, r.ao_applied) == (0, (300, 400))
+    finally:
+        daq.close()
+
+
+def test_serial_bad_crc_gets_nack_1_with_the_received_seq_and_is_retried(sdev):
+    daq = open_serial(sdev)
+    try:
+        n = len(sdev.received)
+        sdev.corrupt_next_rx = True  # line noise on the host -> device wire
+        r = daq.exchange((100, 200))
+        assert r.ao_applied == (100, 200) and r.ai == sdev.log[-1].ai
+        # the corrupted request never framed; its NACK carried the SEQ the host had sent
+        nack_seq, code = sdev.nacks_sent[-1]
+        assert code == tp.NACK_CRC
+        retry_seq = sdev.received[n][1]
+        assert retry_seq != nack_seq and len(sdev.received) == n + 1
+        assert (daq.stats.nacks, daq.stats.retries) == (1, 1)
+        assert daq.read_status().rx_crc_errors == 1
+    finally:
+        daq.close()
+
+
+def test_serial_close_leaves_the_outputs_at_zero(sdev):
+    daq = open_serial(sdev)
+    daq.exchange((3000, 2500))
+    assert sdev.board.applied() == (3000, 2500)
+    daq.close()
+    assert sdev.board.asked == (0, 0) and sdev.board.applied() == (0, 0)
+    daq.close()  # idempotent
+
+
+def test_rig_check_against_the_third_party_serial_device(sdev, tmp_path):
+    p = subprocess.run(
+        [sys.executable, "-m", "rig.cli", "check", "--backend", "serial", "--port", sdev.path,
+         "--seconds", "0.4", "--logs", str(tmp_path / "logs"), "--json"],
+        capture_output=True, text=True, cwd=tmp_path, timeout=30)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    for key in ("device", "levels_cm", "noise_cm", "status", "link"):
+        assert key in out
+    assert out["device"]["device_id"] == 0x7A11C0DE
+    assert out["device"]["fw_version"] == 0x0307
+    # the levels are the mean of what the device sampled with the pumps at 0: the n
+    # exchanges before the last one (close() zeroes the outputs once more)
+    assert sdev.received[-1] == (tp.EXCHANGE, sdev.log[-1].seq, bytes(4))
+    zero = [s for s in sdev.log if s.asked == (0, 0)]
+    n = out["samples"]
+    assert n >= 3 and len(zero) >= n + 1
+    for i in range(4):
+        mean = sum(s.ai[i] for s in zero[-n - 1:-1]) / n
+        assert out["levels_counts"][i] == pytest.approx(mean, abs=1e-6)
+        # the built-in config's nominal calibration: 0 cm = 410, 30 cm = 3686 counts
+        assert out["levels_cm"][i] == pytest.approx((mean - 410) * 30 / 3276, abs=1e-6)
+        assert 0 < out["noise_cm"][i] < 0.2
+    assert out["status"]["seen"] == 0
+    assert out["link"]["requests"] >= n and out["link"]["crc_errors"] == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# CAN
+
+
+NODE = 5
+
+
+@pytest.fixture
+def cdev():
+    with tp.CanTankDAQ(f"interop-{uuid.uuid4().hex[:8]}", node=NODE) as dev:
+        yield dev
+
+
+def open_can(dev: tp.CanTankDAQ, **kw) -> CanDAQ:
+    kw.setdefault("period_s", 0.05)
+    daq = CanDAQ(interface="virtual", channel=dev.channel, node=NODE, **kw)
+    daq.open()
+    return daq
+
+
+def test_can_open_starts_the_node_from_pre_operational(cdev):
+    time.sleep(0.05)
+    assert cdev.state == tp.PRE_OPERATIONAL
+    assert cdev.heartbeats and {s for _, s in cdev.heartbeats} == {tp.PRE_OPERATIONAL}
+    daq = open_can(cdev)
+    try:
+        assert cdev.state == tp.OPERATIONAL
+        assert cdev.nmt_received[0] in ((0x01, NODE), (0x01, 0))
+        info = daq.describe()
+        assert (info.backend, info.n_ai, info.n_ao) == ("can", 4, 2)
+        assert info.extra["node"] == NODE
+        assert cdev.ignored_cmds == 0  # nothing sent before the node was operational
+        time.sleep(0.12)
+        assert cdev.heartbeats[-1][1] == tp.OPERATIONAL
+    finally:
+        daq.close()
+
+
+def test_can_exchanges_return_what_the_node_sampled_across_its_tick_wrap(cdev):
+    daq = open_can(cdev)
+    try:
+        rows = []
+        for k in range(300):
+            ao = ((k * 53) % 4096, (k * 29 + 7) % 4096)
+            r = daq.exchange(ao)
+            s = cdev.log[-1]  # the answer to this PUMP_CMD (the node logs before sending)
+            assert s.asked == ao
+            assert r.ai == s.ai
+            assert r.status == s.status == 0
+            assert r.ao_applied == s.ao_applied == ao
+            rows.append((r, s))
+            if k % 50 == 0:
+                time.sleep(0.03)  # let the 10 ms ticks advance past their wrap
+        assert len({r.ai[0] for r, _ in rows}) > 5
+        ticks = [s.clock for _, s in rows]
+        assert any(b < a for a, b in zip(ticks, ticks[1:], strict=False))
+        for (ra, sa), (rb, sb) in zip(rows, rows[1:], strict=False):
+            assert rb.t_device_s - ra.t_device_s == pytest.approx(
+                ((sb.clock - sa.clock) % 256) * 0.010, abs=1e-9)
+        assert daq.stats.seq_mismatches == 0 and daq.stats.crc_errors == 0
+    finally:
+        daq.close()
+
+
+def test_can_status_flags_as_the_driver_reports_them(cdev):
+    daq = open_can(cdev)
+    b = cdev.board
+    try:
+        b.tanks.pinned[0] = 28.6
+        time.sleep(0.01)
+        r = daq.exchange((1000, 1000))
+        assert Status.names(r.status) == ["HIGH_LEVEL", "OUTPUT_CLAMPED"]
+        assert r.ao_applied == (0, 0)
+        b.tanks.pinned[0] = 10.0
+        time.sleep(0.01)
+        assert daq.exchange((1000, 1000)).ao_applied == (1000, 1000)
+
+        b.adc_faults[3] = tp.OPEN_WIRE
+        r = daq.exchange((1000, 1000))
+        assert Status.names(r.status) == ["ADC_FAULT"] and r.ai[3] == tp.OPEN_WIRE
+        b.adc_faults.clear()
+
+        st = daq.estop()
+        assert st & Status.ESTOP and b.latched == tp.ESTOP
+        r = daq.exchange((1000, 1000))
+        assert Status.names(r.status) == ["ESTOP", "OUTPUT_CLAMPED"]
+        assert r.ao_applied == (0, 0)
+        assert daq.clear_faults() == 0
+        assert daq.exchange((1000, 1000)).ao_applied == (1000, 1000)
+    finally:
+        daq.close()
+
+
+def test_can_watchdog_trips_when_the_host_stops(cdev):
+    daq = open_can(cdev)
+    try:
+        daq.exchange((2500, 2500))
+        time.sleep(0.32)  # > 250 ms without PUMP_CMD; heartbeats keep coming
+        with cdev.board.lock:
+            assert cdev.board.latched == tp.WDT_TRIPPED
+            assert cdev.board.applied() == (0, 0)
+        r = daq.exchange((2500, 2500))
+        assert Status.names(r.status) == ["WDT_TRIPPED", "OUTPUT_CLAMPED"]
+        assert r.ao_applied == (0, 0)
+        r = daq.exchange((2500, 2500))  # latched: the driver does not clear it by itself
+        assert r.status & Status.WDT_TRIPPED
+        assert daq.clear_faults() == 0
+        assert daq.exchange((2500, 2500)).ao_applied == (2500, 2500)
+    finally:
+        daq.close()
+
+
+def test_can_dac_over_4095_is_a_clear_error_and_never_reaches_the_node(cdev):
+    daq = open_can(cdev)
+    try:
+        daq.exchange((300, 400))
+        n = len(cdev.log)
+        # the node would silently ignore it (no answer): the driver must refuse it itself
+        with pytest.raises((DAQError, ValueError), match="4095"):
+            daq.exchange((300, 4096))
+        time.sleep(0.01)
+        assert len(cdev.log) == n and cdev.ignored_cmds == 0
+        assert cdev.board.asked == (300, 400)
+        assert daq.exchange((300, 400)).ao_applied == (300, 400)
+    finally:
+        daq.close()
+
+
+def test_can_close_leaves_the_outputs_at_zero(cdev):
+    daq = open_can(cdev)
+    daq.exchange((3500, 100))
+    assert cdev.board.applied() == (3500, 100)
+    daq.close()
+    time.sleep(0.01)
+    assert cdev.board.asked == (0, 0) and cdev.board.applied() == (0, 0)
+    daq.close()

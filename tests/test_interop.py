@@ -221,6 +221,65 @@ def test_serial_bad_crc_gets_nack_1_with_the_received_seq_and_is_retried(sdev):
         daq.close()
 
 
+def test_serial_refusals_are_clear_nacks(sdev):
+    daq = open_serial(sdev)
+    try:
+        for ftype, payload, code in ((0x42, b"", 3), (tp.EXCHANGE, b"\x01\x02\x03", 2),
+                                     (tp.HELLO, b"x", 2)):
+            with pytest.raises(DeviceNack) as e:
+                daq.request(ftype, payload)
+            assert e.value.code == code and f"NACK {code}" in str(e.value)
+        assert daq.exchange((10, 20)).ao_applied == (10, 20)
+    finally:
+        daq.close()
+
+
+def matches_device(dev: tp.SerialTankDAQ, daq: SerialDAQ, r, ao) -> None:
+    s = {x.clock: x for x in dev.log}[daq.last_answer.t_us]
+    assert (s.asked, s.ai, s.status, s.ao_applied) == (ao, r.ai, r.status, r.ao_applied)
+
+
+def test_serial_survives_noise_split_and_late_answers(sdev):
+    daq = open_serial(sdev)
+    try:
+        sdev.corrupt_next_tx = True  # a bit flips on the way back
+        r = daq.exchange((11, 12))
+        matches_device(sdev, daq, r, (11, 12))
+        assert daq.stats.crc_errors == 1
+        sdev.garbage_next_tx = b"\x00\xa5\x13\xa5\x5a\x40"  # noise, with a false SOF
+        r = daq.exchange((13, 14))
+        matches_device(sdev, daq, r, (13, 14))
+        assert daq.stats.garbage_bytes >= 6
+        sdev.chunk_s = 0.0005  # the answer dribbles in, 7 bytes at a time
+        r = daq.exchange((15, 16))
+        matches_device(sdev, daq, r, (15, 16))
+        sdev.chunk_s = 0.0
+        sdev.delay_next_s = 1.3 * daq.request_timeout_s  # one answer later than the allowance
+        r = daq.exchange((17, 18))
+        matches_device(sdev, daq, r, (17, 18))  # whichever attempt's answer, it is genuine
+        for ao in ((19, 20), (21, 22), (23, 24)):  # the leftover answer is not taken for these
+            matches_device(sdev, daq, daq.exchange(ao), ao)
+    finally:
+        daq.close()
+
+
+def test_serial_host_restart_finds_the_watchdog_latched(sdev):
+    first = open_serial(sdev, watchdog_ms=60)
+    first.exchange((900, 900))
+    first._ser.close()  # the host process dies: no close(), the device is left running
+    time.sleep(0.2)
+    assert sdev.board.latched == tp.WDT_TRIPPED and sdev.board.applied() == (0, 0)
+    daq = open_serial(sdev, watchdog_ms=60)
+    try:
+        assert "fault_latched" in [e.kind for e in daq.poll_events()]
+        r = daq.exchange((900, 900))
+        assert r.status & Status.WDT_TRIPPED and r.ao_applied == (0, 0)
+        assert daq.clear_faults() == 0
+        assert daq.exchange((900, 900)).ao_applied == (900, 900)
+    finally:
+        daq.close()
+
+
 def test_serial_close_leaves_the_outputs_at_zero(sdev):
     daq = open_serial(sdev)
     daq.exchange((3000, 2500))
@@ -393,3 +452,81 @@ def test_can_close_leaves_the_outputs_at_zero(cdev):
     time.sleep(0.01)
     assert cdev.board.asked == (0, 0) and cdev.board.applied() == (0, 0)
     daq.close()
+
+
+def test_can_pairs_levels_and_status_around_other_traffic(cdev):
+    # another node shares the bus, and our node's due heartbeat goes out between LEVELS and
+    # STATUS: "answered by one LEVELS frame followed by one STATUS frame" holds either way
+    cdev.heartbeat_between = True
+    with tp.CanTankDAQ(cdev.channel, node=NODE + 1):
+        daq = open_can(cdev)
+        try:
+            t_end = time.monotonic() + 0.45
+            k = 0
+            while time.monotonic() < t_end:
+                ao = (k % 4096, (3 * k) % 4096)
+                r = daq.exchange(ao)
+                s = cdev.log[-1]
+                assert (s.asked, s.ai, s.status, s.ao_applied) == (ao, r.ai, r.status,
+                                                                   r.ao_applied)
+                k += 1
+            assert cdev.heartbeats_between >= 2
+            assert daq.stats.crc_errors == daq.stats.timeouts == 0
+        finally:
+            daq.close()
+
+
+def test_can_commands_use_only_the_specified_bits(cdev):
+    daq = open_can(cdev)
+    try:
+        daq.exchange((1, 2))
+        daq.estop()
+        daq.clear_faults()
+        daq.exchange((3, 4))
+    finally:
+        daq.close()
+    for data in cdev.commands:
+        assert data[6] == 0 and data[5] & ~0x03 == 0  # reserved 0, flags bit0/bit1 only
+        assert tp.crc8_sae_j1850(data[:7]) == data[7]
+    flags = [d[5] for d in cdev.commands]
+    assert 0x01 in flags and 0x02 in flags
+    assert not any(f == 0x03 for f in flags)
+    seqs = [d[4] for d in cdev.commands]
+    assert len(set(seqs)) == len(seqs)
+
+
+def test_can_host_restart_finds_the_watchdog_latched(cdev):
+    first = open_can(cdev)
+    first.exchange((700, 700))
+    first._bus.shutdown()  # the host process dies: no close(), the node stays operational
+    time.sleep(0.32)
+    assert cdev.board.latched == tp.WDT_TRIPPED and cdev.board.applied() == (0, 0)
+    daq = open_can(cdev)
+    try:
+        assert daq.describe().extra["status_at_open"] == ["WDT_TRIPPED"]
+        r = daq.exchange((700, 700))
+        assert r.status & Status.WDT_TRIPPED and r.ao_applied == (0, 0)
+        assert daq.clear_faults() == 0
+        assert daq.exchange((700, 700)).ao_applied == (700, 700)
+    finally:
+        daq.close()
+
+
+def test_can_node_power_cycle_is_restarted_by_the_driver(cdev):
+    daq = open_can(cdev)
+    try:
+        daq.exchange((500, 500))
+        cdev.power_cycle()  # the node browns out and reboots: pre-operational, fresh
+        ok = None
+        t_end = time.monotonic() + 1.0
+        while ok is None and time.monotonic() < t_end:
+            try:
+                ok = daq.exchange((500, 500))
+            except DAQError:
+                time.sleep(0.02)
+        assert ok is not None and ok.ai == cdev.log[-1].ai
+        assert cdev.state == tp.OPERATIONAL
+        assert [c for c, _ in cdev.nmt_received].count(0x01) == 2
+        assert "reconnected" in [e.kind for e in daq.poll_events()]
+    finally:
+        daq.close()

@@ -227,7 +227,9 @@ class SerialTankDAQ:
 
     Test hooks: `board` (pin levels, inject ADC faults), `log` (every EXCHANGE answered),
     `received` (every request that framed: (type, seq, payload)), `corrupt_next_rx` (flip a
-    bit of the next frame received: line noise on the host -> device wire)."""
+    bit of the next frame received: line noise on the host -> device wire), `corrupt_next_tx`
+    and `garbage_next_tx` (noise on the way back), `chunk_s` (the answer leaves in pieces
+    this far apart, like a UART behind a slow USB bridge)."""
 
     def __init__(self, board: Board | None = None, *, fw_version: int = 0x0307,
                  device_id: int = 0x7A11C0DE, min_period_us: int = 2500,
@@ -240,6 +242,10 @@ class SerialTankDAQ:
         self.received: list[tuple[int, int, bytes]] = []
         self.nacks_sent: list[tuple[int, int]] = []  # (seq, code)
         self.corrupt_next_rx = False
+        self.corrupt_next_tx = False
+        self.garbage_next_tx = b""
+        self.chunk_s = 0.0
+        self.delay_next_s = 0.0  # one answer this much later than usual
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         self.path = os.ttyname(self._slave)
@@ -314,9 +320,20 @@ class SerialTankDAQ:
             self._handle(raw[3], raw[4], bytes(raw[5:-2]))
 
     def _send(self, data: bytes) -> None:
-        if self.reply_delay_s:
-            time.sleep(self.reply_delay_s)
-        os.write(self._master, data)
+        delay, self.delay_next_s = self.reply_delay_s + self.delay_next_s, 0.0
+        if delay:
+            time.sleep(delay)
+        if self.corrupt_next_tx:
+            self.corrupt_next_tx = False
+            data = data[:-3] + bytes((data[-3] ^ 0x04,)) + data[-2:]
+        if self.garbage_next_tx:
+            data, self.garbage_next_tx = self.garbage_next_tx + data, b""
+        if not self.chunk_s:
+            os.write(self._master, data)
+            return
+        for i in range(0, len(data), 7):
+            os.write(self._master, data[i:i + 7])
+            time.sleep(self.chunk_s)
 
     def _nack(self, seq: int, code: int) -> None:
         self.nacks_sent.append((seq, code))
@@ -392,6 +409,11 @@ class CanTankDAQ:
         self.heartbeats: list[tuple[float, int]] = []  # (monotonic time, state) sent
         self.nmt_received: list[tuple[int, int]] = []
         self.ignored_cmds = 0  # bad crc8, DLC, DAC over 4095, not operational
+        self.commands: list[bytes] = []  # every PUMP_CMD addressed to us, raw
+        # a heartbeat that falls due may wait up to 5 ms for an answer and go out between its
+        # LEVELS and STATUS (on a real bus another node's frames can land there as well)
+        self.heartbeat_between = False
+        self.heartbeats_between = 0
         self.bus = can.Bus(interface=interface, channel=channel)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="thirdparty-can", daemon=True)
@@ -424,12 +446,24 @@ class CanTankDAQ:
                 self._on_frame(msg, now)
             with self.board.lock:
                 self.board.tick(now)
-            if now >= self._next_hb:
-                self._tx(0x700 + self.node, bytes((self.state,)))
-                self.heartbeats.append((now, self.state))
-                self._next_hb += 0.100
-                if self._next_hb < now:  # we were starved: keep the phase, skip the missed
-                    self._next_hb += 0.100 * math.ceil((now - self._next_hb) / 0.100)
+            if not (self.heartbeat_between and now - self._next_hb < 0.005):
+                self._heartbeat(now)
+
+    def _heartbeat(self, now: float) -> bool:
+        if now < self._next_hb:
+            return False
+        self._tx(0x700 + self.node, bytes((self.state,)))
+        self.heartbeats.append((now, self.state))
+        self._next_hb += 0.100
+        if self._next_hb < now:  # we were starved: keep the phase, skip the missed ones
+            self._next_hb += 0.100 * math.ceil((now - self._next_hb) / 0.100)
+        return True
+
+    def power_cycle(self) -> None:
+        """A brown-out: the node reboots pre-operational with a fresh board (plant unchanged)."""
+        self._enter(PRE_OPERATIONAL)
+        with self.board.lock:
+            self.board.reset()
 
     def _enter(self, state: int) -> None:
         b = self.board
@@ -455,12 +489,11 @@ class CanTankDAQ:
             elif data[0] == 0x80:
                 self._enter(PRE_OPERATIONAL)
             elif data[0] == 0x81:
-                self._enter(PRE_OPERATIONAL)
-                with self.board.lock:
-                    self.board.reset()
+                self.power_cycle()
             return
         if msg.arbitration_id != 0x200 + self.node:
             return
+        self.commands.append(data)
         if (self.state != OPERATIONAL or len(data) != 8 or crc8_sae_j1850(data[:7]) != data[7]):
             self.ignored_cmds += 1
             return
@@ -483,5 +516,7 @@ class CanTankDAQ:
         if self.reply_delay_s:
             time.sleep(self.reply_delay_s)
         self._tx(0x180 + self.node, struct.pack("<4H", *ai))
+        if self.heartbeat_between and self._heartbeat(time.monotonic()):
+            self.heartbeats_between += 1
         body = struct.pack("<BBHHB", seq, st, *applied, ticks)
         self._tx(0x280 + self.node, body + bytes((crc8_sae_j1850(body),)))

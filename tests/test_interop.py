@@ -203,18 +203,22 @@ def test_serial_dac_over_4095_is_a_clear_error_and_changes_nothing(sdev):
         daq.close()
 
 
-def test_serial_bad_crc_gets_nack_1_with_the_received_seq_and_is_retried(sdev):
+@pytest.mark.parametrize("where", ["payload", "seq"])
+def test_serial_bad_crc_gets_nack_1_with_the_received_seq_and_is_retried(sdev, where):
     daq = open_serial(sdev)
     try:
         n = len(sdev.received)
+        sdev.corrupt_rx_byte = 4 if where == "seq" else None
         sdev.corrupt_next_rx = True  # line noise on the host -> device wire
         r = daq.exchange((100, 200))
         assert r.ao_applied == (100, 200) and r.ai == sdev.log[-1].ai
-        # the corrupted request never framed; its NACK carried the SEQ the host had sent
-        nack_seq, code = sdev.nacks_sent[-1]
-        assert code == tp.NACK_CRC
+        # the corrupted request never framed; its NACK carried the SEQ as received, which
+        # is not the one the host sent when the noise hit the SEQ byte itself
+        sent, received = sdev.corrupted_seq
+        assert (sent == received) == (where == "payload")
+        assert sdev.nacks_sent[-1] == (received, tp.NACK_CRC)
         retry_seq = sdev.received[n][1]
-        assert retry_seq != nack_seq and len(sdev.received) == n + 1
+        assert retry_seq not in (sent, received) and len(sdev.received) == n + 1
         assert (daq.stats.nacks, daq.stats.retries) == (1, 1)
         assert daq.read_status().rx_crc_errors == 1
     finally:

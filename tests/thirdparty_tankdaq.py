@@ -242,6 +242,8 @@ class SerialTankDAQ:
         self.received: list[tuple[int, int, bytes]] = []
         self.nacks_sent: list[tuple[int, int]] = []  # (seq, code)
         self.corrupt_next_rx = False
+        self.corrupt_rx_byte: int | None = None  # which byte of the frame; None: the payload
+        self.corrupted_seq: tuple[int, int] | None = None
         self.corrupt_next_tx = False
         self.garbage_next_tx = b""
         self.chunk_s = 0.0
@@ -307,7 +309,10 @@ class SerialTankDAQ:
             raw = bytearray(buf[:need])
             if self.corrupt_next_rx:
                 self.corrupt_next_rx = False
-                raw[5 + length // 2] ^= 0x10
+                at = 5 + length // 2 if self.corrupt_rx_byte is None else self.corrupt_rx_byte
+                before = raw[4]
+                raw[at] ^= 0x10
+                self.corrupted_seq = (before, raw[4])  # SEQ as sent, SEQ as received
             if crc16_ccitt_false(bytes(raw[2:-2])) != raw[-2] | raw[-1] << 8:
                 with self.board.lock:
                     self.board.rx_crc_errors += 1

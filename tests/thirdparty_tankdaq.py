@@ -9,7 +9,8 @@ differently from what a first implementation would pick:
 - the device clock starts at an arbitrary value close to its wrap (serial t_us u32, CAN 10 ms
   ticks u8), so a short test crosses it;
 - answers leave a little after the request (reply_delay_s), not at once;
-- the CAN heartbeat has its own phase (first one 37 ms after power-up), strictly every 100 ms;
+- the CAN heartbeat has its own phase (first one 37 ms after power-up), every 100 ms; with
+  `heartbeat_between` a due one waits up to 5 ms and goes out between LEVELS and STATUS;
 - sensors: a per-board offset and gain (not the nominal 410 / 3686), Gaussian noise and a
   ripple, so values vary from sample to sample;
 - the float switches have hysteresis (up at 28.0 cm, down below 27.6 cm);

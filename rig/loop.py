@@ -52,13 +52,15 @@ backstop in between. A watchdog trip found at the start of a run (the host was i
 runs longer than the watchdog timeout) is cleared and recorded; ESTOP is never cleared here.
 
 Clocks: WallClock for hardware and free-running devices (real-time settings from rig.rt
-applied to the calling thread for the run and undone after); VirtualClock for the lock-step
+applied to the calling thread for the run and undone after, the cyclic garbage collector
+paused for the run); VirtualClock for the lock-step
 simulator, where the loop runs as fast as the CPU allows and produces the same records.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import signal
 import struct
@@ -174,6 +176,12 @@ class ControlLoop:
         self._events = []
         self.supervisor.set_emit(self._event)
         restore = self._install_signals()
+        # The cyclic garbage collector is paused for a real-time run: the periods create no
+        # reference cycles (their garbage goes at once by reference counting), and a
+        # collection in the loop's thread took 0.5-3 ms here (several deadlines at 1 kHz).
+        gc_was_enabled = gc.isenabled()
+        if self.clock.realtime:
+            gc.disable()
         if self.realtime is not None:
             granted = self.realtime.apply()
             if granted.get("refused"):
@@ -206,6 +214,8 @@ class ControlLoop:
             if self.realtime is not None:
                 self.realtime.restore()
             restore()
+            if gc_was_enabled:
+                gc.enable()
         if trip is not None:
             reason = f"trip: {trip.message}"
         elif self.zero_on_exit or reason != "duration" and reason != "done":

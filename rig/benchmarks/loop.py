@@ -212,6 +212,9 @@ def run(args: argparse.Namespace):
                                   live_url=live_url)
             time.sleep(1.0)  # let the recorder process (and its live sink) start up first
         loop = ControlLoop(daq, cal, cfg, clock=WallClock(spin_s=spin_us * 1e-6), sink=sink)
+        # the free-running plant integrates all the time since its last exchange in the next
+        # one: catch it up now, not in the first period (a real rig has no such cost)
+        daq.exchange((0, 0))
         res = loop.run(bench_policy(cfg, h), duration_s=args.duration)
         lat = res.columns["lateness_us"]
         wall = res.columns["wall_ns"]

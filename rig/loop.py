@@ -8,9 +8,13 @@ Contract (the sequencer and the commands code against exactly this):
     loop.close()                                                       # outputs to 0
 
 RunResult: completed (bool), reason ("duration", "done", "trip: <why>", "interrupted",
-"error: <why>"), n_periods (periods executed), columns (this run's rig.sample.SAMPLE_FIELDS
-as numpy arrays), timing (lateness_us / compute_us / rtt_us percentiles, missed, cycles),
-events (list of dicts), trip (rule, message, values, t_s) or None.
+"error: <why>"), n_periods (periods executed = rows), columns (this run's
+rig.sample.SAMPLE_FIELDS as numpy arrays), timing (lateness_us {p50, p99, p999, max},
+compute_us and rtt_us {p50, p99, max}, missed, cycles = periods of the run's schedule, plus
+link_errors, dropped (rows the sink could not take), limited_periods), events (list of
+dicts: kind, message, t_s, data), trip (rule, message, values, t_s) or None.
+Between runs: daq.clear_faults() after a trip (ESTOP stays latched), stop() from another
+thread or a signal handler ends the current run after its period.
 
 One period k (deadline t0 + k h):
  1. wait for the absolute deadline (Clock.wait_until; WallClock sleeps then spins);

@@ -298,9 +298,11 @@ class ControlLoop:
                 self._event("link_error", str(e), t_s, error=type(e).__name__)
                 v = link_failure(t_s, e)
                 if v is not None:
+                    self._cycle = cycle0 + k + 1
                     self._trip(v, t_s)
-                    return v, "trip", k, missed_total
+                    return v, "trip", k + 1, missed_total
                 k += 1
+                self._cycle = cycle0 + k
                 deadline = t0 + k * h
                 continue
             tx = perf()
@@ -318,6 +320,7 @@ class ControlLoop:
                 pack_row(buf, n_rows * row_bytes, *row)
                 self._n_rows = n_rows + 1
                 push(row)
+                self._cycle = cycle0 + k + 1
                 return v, "trip", k + 1, missed_total
             a0, a1, a2, a3 = ai
             levels = ((a0 - z0) * g0, (a1 - z1) * g1, (a2 - z2) * g2, (a3 - z3) * g3)
@@ -358,11 +361,10 @@ class ControlLoop:
             push(row)
             missed = 0
             k += 1
+            self._cycle = cycle0 + k  # (kept current: an exception may end the run anywhere)
             if cmd.done:
-                self._cycle = cycle0 + k
                 return None, "done", k, missed_total
             if self._stop is not None:
-                self._cycle = cycle0 + k
                 return None, self._stop, k, missed_total
             if k >= next_prog:
                 next_prog = k + prog_every

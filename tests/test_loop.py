@@ -198,11 +198,17 @@ class Failing:
 
 def test_an_exception_stops_safely():
     cfg, daq = rig()
-    res = make_loop(cfg, daq).run(Failing(), duration_s=10.0)
+    loop = make_loop(cfg, daq)
+    res = loop.run(Failing(), duration_s=10.0)
     assert res.reason == "error: ZeroDivisionError: policy bug" and not res.completed
     assert res.n_periods == 10
     assert daq.board.applied == [0, 0] and daq.board.latched & Status.ESTOP
     assert any(e["kind"] == "error" for e in res.events)
+    # the same loop runs again once the operator cleared the ESTOP; cycles carry on
+    assert make_loop(cfg, daq).run(HoldPumps((0, 1)), duration_s=1).trip["rule"] == "device"
+    daq.clear_faults()
+    res = loop.run(HoldPumps((0.0, 1.75)), duration_s=1.0)
+    assert res.completed and res.columns["cycle"][0] == 10
 
 
 def test_watchdog_tripped_while_idle_is_cleared_at_start_estop_is_not():

@@ -77,7 +77,7 @@ from typing import Any
 import numpy as np
 
 from drivers.base import DAQ, DAQError, Status
-from drivers.calibration import DAC_MAX, TANK_HEIGHT_CM, Calibration, Reading
+from drivers.calibration import DAC_MAX, Calibration, Reading
 from rig.clock import Clock
 from rig.policy import Policy
 from rig.rt import RealtimeSettings
@@ -259,11 +259,16 @@ class ControlLoop:
         new = object.__new__
         perf = time.perf_counter
         realtime = clock.realtime
-        z0, z1, z2, z3 = (float(v) for v in cal.level_zero_counts[:4])
-        g0, g1, g2, g3 = (TANK_HEIGHT_CM / float(v) for v in cal.level_span_counts[:4])
         fs0, fs1 = (float(v) for v in cal.pump_full_scale_v[:2])
-        vc0, vc1 = DAC_MAX / fs0, DAC_MAX / fs1  # volts -> counts
-        cv0, cv1 = fs0 / DAC_MAX, fs1 / DAC_MAX  # counts -> volts
+        # counts -> cm and V as lookup tables over the 12-bit range, filled by
+        # drivers.calibration itself (bit-identical values; a list index costs a third of the
+        # int-float arithmetic per period)
+        table = [cal.levels_cm((c, c, c, c)) for c in range(DAC_MAX + 1)]
+        lt0, lt1, lt2, lt3 = ([t[i] for t in table] for i in range(4))
+        table = [cal.pump_volts((c, c)) for c in range(DAC_MAX + 1)]
+        vt0, vt1 = ([t[i] for t in table] for i in range(2))
+        del table
+        levels_cm, pump_volts = cal.levels_cm, cal.pump_volts
         expf = float(experiment)
         cycle0 = self._cycle
         ao = self._ao
@@ -323,9 +328,15 @@ class ControlLoop:
                 self._cycle = cycle0 + k + 1
                 return v, "trip", k + 1, missed_total
             a0, a1, a2, a3 = ai
-            levels = ((a0 - z0) * g0, (a1 - z1) * g1, (a2 - z2) * g2, (a3 - z3) * g3)
             p0, p1 = raw.ao_applied
-            applied_v = (p0 * cv0, p1 * cv1)
+            try:
+                if (a0 | a1 | a2 | a3 | p0 | p1) < 0:  # a negative index would wrap
+                    raise IndexError
+                levels = (lt0[a0], lt1[a1], lt2[a2], lt3[a3])
+                applied_v = (vt0[p0], vt1[p1])
+            except (IndexError, TypeError):  # counts outside 12 bits (or not ints): compute
+                levels = levels_cm(ai)
+                applied_v = pump_volts((p0, p1))
             # Reading(raw, levels, applied_v) without the frozen dataclass's __init__ (three
             # object.__setattr__ calls): same object, a third of the cost
             if _READING_HAS_DICT:
@@ -343,9 +354,10 @@ class ControlLoop:
             cmd = step(t_s, reading)
             volts = limit(list(cmd.pumps_v), t_s)
             u0, u1 = volts
-            c = int(u0 * vc0 + 0.5)  # limit() keeps volts >= 0: int() rounds like floor
+            # as Calibration.pump_counts; limit() keeps volts >= 0, so int() rounds as floor
+            c = int(u0 * DAC_MAX / fs0 + 0.5)
             ao[0] = c if c <= DAC_MAX else DAC_MAX
-            c = int(u1 * vc1 + 0.5)
+            c = int(u1 * DAC_MAX / fs1 + 0.5)
             ao[1] = c if c <= DAC_MAX else DAC_MAX
             tc = perf()
             rtt = tx - tw

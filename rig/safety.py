@@ -36,6 +36,7 @@ counts, so no conversion happens here).
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -86,10 +87,14 @@ class Supervisor:
         # fast path: the per-channel band that passes every range and level rule at once, and
         # the largest count step that passes the rate rule over one period
         self._fast = n_ai == 4 and n_ao == 2
-        self._lo_ok = tuple(max(self._cmin, self._lo_counts[i]) for i in range(n_ai))
-        self._hi_ok = tuple(min(self._cmax, self._hi_counts[i]) for i in range(n_ai))
-        self._step_ok = tuple((self._max_rate * self.h + self._margin) / self._cm_per_count[i]
-                              for i in range(n_ai))
+        # As integers (ceil / floor of the float limits): for integer counts the test is the
+        # same, and int-int comparisons cost a third of int-float ones. A value the integer
+        # band rejects only takes the exact slow path, so this can never hide a violation.
+        self._lo_ok = tuple(math.ceil(max(self._cmin, self._lo_counts[i])) for i in range(n_ai))
+        self._hi_ok = tuple(math.floor(min(self._cmax, self._hi_counts[i]))
+                            for i in range(n_ai))
+        self._step_ok = tuple(math.floor((self._max_rate * self.h + self._margin)
+                                         / self._cm_per_count[i]) for i in range(n_ai))
         self._emit = emit or (lambda kind, message, t_s, **data: None)
         self.reset()
 

@@ -61,8 +61,15 @@ def test_virtual_run_records_every_period_with_one_period_output_delay():
     # the rows the sink got are the columns
     np.testing.assert_array_equal(np.array(sink.rows)[:, SAMPLE_FIELDS.index("level2_cm")],
                                   c["level2_cm"])
-    # the command computed in period k is what the board applied in period k + 1
+    # counts -> cm / V exactly as drivers.calibration converts them
     cal = Calibration()
+    counts = np.stack([c[f"level{i}_counts"] for i in range(1, 5)], axis=1).astype(int)
+    levels = np.array([cal.levels_cm(tuple(r)) for r in counts])
+    np.testing.assert_array_equal(levels, np.stack([c[f"level{i}_cm"] for i in range(1, 5)], 1))
+    applied = np.array([cal.pump_volts(cal.pump_counts((a, b))) for a, b in
+                        zip(c["pump1_applied_v"], c["pump2_applied_v"], strict=True)])
+    np.testing.assert_array_equal(applied[:, 1], c["pump2_applied_v"])
+    # the command computed in period k is what the board applied in period k + 1
     sent = np.array([cal.pump_volts(cal.pump_counts((a, b)))
                      for a, b in zip(c["pump1_cmd_v"], c["pump2_cmd_v"], strict=True)])
     np.testing.assert_allclose(c["pump2_applied_v"][1:], sent[:-1, 1], atol=1e-12)

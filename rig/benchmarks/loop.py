@@ -58,14 +58,27 @@ def start_rerun_server(stack: contextlib.ExitStack) -> str:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
+    # `python -m rerun` runs the real server as a child process: give both their own process
+    # group and stop the group, or the server outlives the benchmark
     proc = subprocess.Popen([sys.executable, "-m", "rerun", "--serve-grpc", "--port", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
 
     def stop() -> None:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
+        import os
+        import signal
+
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                proc.wait(5)
+                time.sleep(0.2)  # let the child go too before checking the group again
+            except subprocess.TimeoutExpired:
+                continue
+        if proc.poll() is None:
             proc.kill()
             proc.wait()
 

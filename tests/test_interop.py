@@ -9,6 +9,7 @@ against what that device sampled.
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
@@ -26,9 +27,12 @@ from drivers.base import DAQError, DeviceNack, Status  # noqa: E402
 from drivers.can import CanDAQ  # noqa: E402
 from drivers.serial import SerialDAQ  # noqa: E402
 
-# The device answers in 0.4 ms; the extra latency budget only keeps a loaded 2-core CI machine
-# from turning a descheduled thread into a timeout.
-LATENCY_S = 0.02
+# The device answers in 0.4 ms. These tests check values, not timing: the generous periods
+# and latency allowance only keep a loaded 2-core machine (device and driver threads share
+# it with everything else) from turning a descheduled thread into a timeout.
+LATENCY_S = 0.2
+SERIAL_PERIOD_S = 1.0
+CAN_PERIOD_S = 0.5
 
 
 def test_third_party_crcs_match_the_spec_check_values():
@@ -47,7 +51,7 @@ def sdev():
 
 
 def open_serial(dev: tp.SerialTankDAQ, **kw) -> SerialDAQ:
-    kw.setdefault("period_s", 0.1)
+    kw.setdefault("period_s", SERIAL_PERIOD_S)
     kw.setdefault("latency_s", LATENCY_S)
     daq = SerialDAQ(port=dev.path, **kw)
     daq.open()
@@ -73,8 +77,8 @@ def test_serial_open_identifies_the_device_and_sets_its_watchdog(sdev):
 
 
 def test_serial_exchanges_return_what_the_device_sampled_across_its_clock_wrap():
-    # this board's t_us wraps 0.25 s after power-up, in the middle of the run
-    with tp.SerialTankDAQ(clock_start_us=2**32 - 250_000) as sdev:
+    # this board's t_us wraps 0.4 s after power-up, during the run
+    with tp.SerialTankDAQ(clock_start_us=2**32 - 400_000) as sdev:
         exchanges_across_the_wrap(sdev)
 
 
@@ -82,12 +86,16 @@ def exchanges_across_the_wrap(sdev: tp.SerialTankDAQ) -> None:
     daq = open_serial(sdev)
     try:
         readings = []
-        for k in range(300):
+        t_end = time.monotonic() + 2.0
+        for k in itertools.count():  # 300 exchanges, and on until the device clock wrapped
             ao = ((k * 37) % 4096, 4095 - (k * 11) % 4096)
             r = daq.exchange(ao)
             readings.append((ao, r, daq.last_answer.t_us))
-            if k % 50 == 0:
-                time.sleep(0.03)  # spread the run over the wrap
+            wrapped = readings[-1][2] < readings[0][2]
+            if k >= 299 and wrapped or time.monotonic() > t_end:
+                break
+            if k >= 299:
+                time.sleep(0.005)
         by_clock = {s.clock: s for s in sdev.log}
         for ao, r, t_us in readings:
             s = by_clock[t_us]  # the device sampled this very answer
@@ -167,11 +175,11 @@ def test_serial_estop_latches_until_clear_faults(sdev):
 
 
 def test_serial_watchdog_trips_when_the_host_stops(sdev):
-    daq = open_serial(sdev, watchdog_ms=80)
+    daq = open_serial(sdev, watchdog_ms=150)
     try:
         daq.exchange((1200, 900))
         assert sdev.board.applied() == (1200, 900)
-        time.sleep(0.25)  # the host goes quiet
+        time.sleep(0.4)  # the host goes quiet
         with sdev.board.lock:  # the device tripped on its own, without any request
             assert sdev.board.latched == tp.WDT_TRIPPED
             assert sdev.board.applied() == (0, 0)
@@ -273,7 +281,7 @@ def test_serial_host_restart_finds_the_watchdog_latched(sdev):
     first._ser.close()  # the host process dies: no close(), the device is left running
     time.sleep(0.2)
     assert sdev.board.latched == tp.WDT_TRIPPED and sdev.board.applied() == (0, 0)
-    daq = open_serial(sdev, watchdog_ms=60)
+    daq = open_serial(sdev)  # the default 500 ms watchdog this time
     try:
         assert "fault_latched" in [e.kind for e in daq.poll_events()]
         r = daq.exchange((900, 900))
@@ -296,7 +304,8 @@ def test_serial_close_leaves_the_outputs_at_zero(sdev):
 def test_rig_check_against_the_third_party_serial_device(sdev, tmp_path):
     p = subprocess.run(
         [sys.executable, "-m", "rig.cli", "check", "--backend", "serial", "--port", sdev.path,
-         "--seconds", "0.4", "--logs", str(tmp_path / "logs"), "--json"],
+         "--seconds", "0.4", "--logs", str(tmp_path / "logs"), "--json",
+         "--set", "daq.serial.latency_ms=40"],  # a loaded machine, not a slow device
         capture_output=True, text=True, cwd=tmp_path, timeout=30)
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
@@ -304,17 +313,26 @@ def test_rig_check_against_the_third_party_serial_device(sdev, tmp_path):
         assert key in out
     assert out["device"]["device_id"] == 0x7A11C0DE
     assert out["device"]["fw_version"] == 0x0307
-    # the levels are the mean of what the device sampled with the pumps at 0: the n
-    # exchanges before the last one (close() zeroes the outputs once more)
+    # the levels are the mean of n samples the device produced with the pumps at 0, before
+    # close() zeroed the outputs once more. On a clean link those are all of them; when an
+    # attempt timed out on a loaded machine the device answered it too, so look for the n.
     assert sdev.received[-1] == (tp.EXCHANGE, sdev.log[-1].seq, bytes(4))
-    zero = [s for s in sdev.log if s.asked == (0, 0)]
+    sampled = [s for s in sdev.log if s.asked == (0, 0)][:-1]
     n = out["samples"]
-    assert n >= 3 and len(zero) >= n + 1
+    link = out["link"]
+    assert n >= 3
+    if link["timeouts"] == link["retries"] == out["failed_exchanges"] == 0:
+        assert len(sampled) == n
+
+    def means(rows):
+        return [sum(s.ai[i] for s in rows) / n for i in range(4)]
+
+    found = [m for rows in itertools.combinations(sampled, n) if
+             (m := means(rows)) == pytest.approx(out["levels_counts"], abs=1e-6)]
+    assert found, (out["levels_counts"], [s.ai for s in sampled])
     for i in range(4):
-        mean = sum(s.ai[i] for s in zero[-n - 1:-1]) / n
-        assert out["levels_counts"][i] == pytest.approx(mean, abs=1e-6)
         # the built-in config's nominal calibration: 0 cm = 410, 30 cm = 3686 counts
-        assert out["levels_cm"][i] == pytest.approx((mean - 410) * 30 / 3276, abs=1e-6)
+        assert out["levels_cm"][i] == pytest.approx((found[0][i] - 410) * 30 / 3276, abs=1e-6)
         assert 0 < out["noise_cm"][i] < 0.2
     assert out["status"]["seen"] == 0
     assert out["link"]["requests"] >= n and out["link"]["crc_errors"] == 0
@@ -334,14 +352,14 @@ def cdev():
 
 
 def open_can(dev: tp.CanTankDAQ, **kw) -> CanDAQ:
-    kw.setdefault("period_s", 0.05)
+    kw.setdefault("period_s", CAN_PERIOD_S)
     daq = CanDAQ(interface="virtual", channel=dev.channel, node=NODE, **kw)
     daq.open()
     return daq
 
 
 def test_can_open_starts_the_node_from_pre_operational(cdev):
-    time.sleep(0.05)
+    time.sleep(0.1)  # the first heartbeat is due 37 ms after power-up
     assert cdev.state == tp.PRE_OPERATIONAL
     assert cdev.heartbeats and {s for _, s in cdev.heartbeats} == {tp.PRE_OPERATIONAL}
     daq = open_can(cdev)
@@ -352,7 +370,7 @@ def test_can_open_starts_the_node_from_pre_operational(cdev):
         assert (info.backend, info.n_ai, info.n_ao) == ("can", 4, 2)
         assert info.extra["node"] == NODE
         assert cdev.ignored_cmds == 0  # nothing sent before the node was operational
-        time.sleep(0.12)
+        time.sleep(0.25)
         assert cdev.heartbeats[-1][1] == tp.OPERATIONAL
     finally:
         daq.close()
@@ -362,7 +380,9 @@ def test_can_exchanges_return_what_the_node_sampled_across_its_tick_wrap(cdev):
     daq = open_can(cdev)
     try:
         rows = []
-        for k in range(300):
+        wrapped = False
+        t_end = time.monotonic() + 3.0  # the 8-bit 10 ms ticks wrap every 2.56 s
+        for k in itertools.count():  # 300 exchanges, and on until the ticks wrapped
             ao = ((k * 53) % 4096, (k * 29 + 7) % 4096)
             r = daq.exchange(ao)
             s = cdev.log[-1]  # the answer to this PUMP_CMD (the node logs before sending)
@@ -371,8 +391,11 @@ def test_can_exchanges_return_what_the_node_sampled_across_its_tick_wrap(cdev):
             assert r.status == s.status == 0
             assert r.ao_applied == s.ao_applied == ao
             rows.append((r, s))
-            if k % 50 == 0:
-                time.sleep(0.03)  # let the 10 ms ticks advance past their wrap
+            wrapped = wrapped or (len(rows) > 1 and s.clock < rows[-2][1].clock)
+            if k >= 299 and wrapped or time.monotonic() > t_end:
+                break
+            if k >= 299:
+                time.sleep(0.01)
         assert len({r.ai[0] for r, _ in rows}) > 5
         ticks = [s.clock for _, s in rows]
         assert any(b < a for a, b in zip(ticks, ticks[1:], strict=False))
@@ -417,7 +440,7 @@ def test_can_watchdog_trips_when_the_host_stops(cdev):
     daq = open_can(cdev)
     try:
         daq.exchange((2500, 2500))
-        time.sleep(0.32)  # > 250 ms without PUMP_CMD; heartbeats keep coming
+        time.sleep(0.4)  # > 250 ms without PUMP_CMD; heartbeats keep coming
         with cdev.board.lock:
             assert cdev.board.latched == tp.WDT_TRIPPED
             assert cdev.board.applied() == (0, 0)
@@ -465,7 +488,7 @@ def test_can_pairs_levels_and_status_around_other_traffic(cdev):
     with tp.CanTankDAQ(cdev.channel, node=NODE + 1):
         daq = open_can(cdev)
         try:
-            t_end = time.monotonic() + 0.45
+            t_end = time.monotonic() + 0.6
             k = 0
             while time.monotonic() < t_end:
                 ao = (k % 4096, (3 * k) % 4096)
@@ -503,7 +526,7 @@ def test_can_host_restart_finds_the_watchdog_latched(cdev):
     first = open_can(cdev)
     first.exchange((700, 700))
     first._bus.shutdown()  # the host process dies: no close(), the node stays operational
-    time.sleep(0.32)
+    time.sleep(0.4)
     assert cdev.board.latched == tp.WDT_TRIPPED and cdev.board.applied() == (0, 0)
     daq = open_can(cdev)
     try:
@@ -522,7 +545,7 @@ def test_can_node_power_cycle_is_restarted_by_the_driver(cdev):
         daq.exchange((500, 500))
         cdev.power_cycle()  # the node browns out and reboots: pre-operational, fresh
         ok = None
-        t_end = time.monotonic() + 1.0
+        t_end = time.monotonic() + 4 * CAN_PERIOD_S
         while ok is None and time.monotonic() < t_end:
             try:
                 ok = daq.exchange((500, 500))

@@ -63,6 +63,8 @@ class Experiment:
     must_finish: bool = False  # the experiment policy must end with done (e.g. "settled")
     seed_key: str = ""  # noise seed from (session seed, seed_key or key): experiments compared
     # with each other (the two designs of an evaluation) can share one noise sequence
+    sensor_noise: bool = True  # False: run with the simulated sensors' noise off, where the
+    # runner can (the sim backend); the result's summary says whether it could
 
 
 @dataclass(frozen=True)
@@ -334,6 +336,14 @@ class Engine:
             return ExperimentResult(exp.key, columns, done.get("info", {}), done, replayed=True)
 
         seed = experiment_seed(self.state.seed, exp.seed_key or exp.key)
+        quiet = getattr(self.runner, "quiet_sensors", None)
+        if exp.sensor_noise or quiet is None:
+            return self._attempts(exp, index, seed, sensor_noise=True)
+        with quiet() as silenced:
+            return self._attempts(exp, index, seed, sensor_noise=not silenced)
+
+    def _attempts(self, exp: Experiment, index: int, seed: int, *,
+                  sensor_noise: bool) -> ExperimentResult:
         last_reason = ""
         attempts = self.retries + 1
         for attempt in range(1, attempts + 1):
@@ -365,6 +375,7 @@ class Engine:
                 "t_s": out.t_end_s, "settle_s": settle_s, "reason": out.reason,
                 "wall_s": time.monotonic() - wall0, "info": info, "seed": seed,
                 "timing": out.timing, "settle_timing": settle_timing,
+                "sensor_noise": sensor_noise,
             }
             summary["file"] = self.store.save_columns(exp.key, out.columns)
             self.state.completed[exp.key] = summary
@@ -505,6 +516,23 @@ class LoopRunner:
                           interrupted=interrupted, n_periods=res.n_periods, t_end_s=t_end,
                           events=res.events, timing=res.timing,
                           t_fault_s=_fault_time(res, t))
+
+    @contextlib.contextmanager
+    def quiet_sensors(self):
+        """Switch the simulated board's sensor noise off for the runs inside (the sim backend
+        only: the board lives in this process). Yields whether it could."""
+        import dataclasses
+
+        board = getattr(self.daq, "board", None)
+        sensor = getattr(board, "sensor", None)
+        if sensor is None or not hasattr(sensor, "noise_cm"):
+            yield False
+            return
+        board.sensor = dataclasses.replace(sensor, noise_cm=0.0)
+        try:
+            yield True
+        finally:
+            board.sensor = sensor
 
     def recover(self) -> None:
         """Before a retry: clear the latched faults (the trip's ESTOP); if the link itself

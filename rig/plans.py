@@ -120,7 +120,7 @@ def estimate_s(cfg: Any, iterations: int) -> dict[str, float]:
     n = iterations * experiments_per_iteration(cfg)
     return {"identify": 600.0 + 2.5 * op.settle_window_s + 500.0,
             "ift": n * experiment_estimate_s(cfg) + (FIRST_SETTLE - 1) * settle * (n > 0),
-            "evaluate": 2 * (settle + PROFILE["t_end"])}
+            "evaluate": 2 * (settle + PROFILE["t_end"]) * (2 if quiet_evaluation(cfg) else 1)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -458,8 +458,30 @@ def evaluate(rig: Rig, u0: float, design: MudeDesign, name: str, *,
                            label=f"Table 2 profile, {name} design", must_finish=True,
                            seed_key="evaluate")  # both designs see the same sensor noise
     c = uniform(res.columns, rig.h)
-    return {"iae": iae(c["t_s"], c["setpoint_cm"], c[f"level{rig.cv + 1}_cm"], rig.h),
-            "key": res.key, "periods_filled": int(len(c["t_s"]) - len(res.columns["t_s"]))}
+    out = {"iae": iae(c["t_s"], c["setpoint_cm"], c[f"level{rig.cv + 1}_cm"], rig.h),
+           "key": res.key, "periods_filled": int(len(c["t_s"]) - len(res.columns["t_s"]))}
+    if quiet_evaluation(cfg):
+        # The IAE of a measured level carries the sensor noise: about sigma sqrt(2/pi) per
+        # second of window (0.04 cm s/s at 0.05 cm), i.e. ~12 cm s in each 300 s window
+        # whatever the controller does. On the simulator the same profile runs once more with
+        # the sensor noise off, which shows what the controllers themselves do.
+        q = yield Experiment(f"evaluate/{name}/quiet", build,
+                             duration_s=PROFILE["t_end"] + rig.h,
+                             settle_timeout_s=op.settle_timeout_s,
+                             label=f"Table 2 profile, {name} design, sensor noise off",
+                             must_finish=True, seed_key="evaluate", sensor_noise=False)
+        if not q.summary.get("sensor_noise", True):
+            cq = uniform(q.columns, rig.h)
+            out["iae_noise_free"] = iae(cq["t_s"], cq["setpoint_cm"],
+                                        cq[f"level{rig.cv + 1}_cm"], rig.h)
+            out["key_noise_free"] = q.key
+    return out
+
+
+def quiet_evaluation(cfg: Any) -> bool:
+    """Whether the evaluation also runs without sensor noise: on the in-process simulator,
+    when its sensors are noisy at all."""
+    return cfg.daq.backend == "sim" and cfg.daq.sim.noise and cfg.plant.noise_cm > 0
 
 
 # ---------------------------------------------------------------------------------------------

@@ -61,6 +61,8 @@ def build_result(session_dir: Path, state: SessionState) -> dict:
         designs[name] = {"beta": d["beta"], "Tm": d["Tm"], "theta": d["theta"],
                          "analysis": {k: d[k] for k in d if k not in ("beta", "Tm", "theta")},
                          "iae": ev.get("iae")}
+        if ev.get("iae_noise_free"):
+            designs[name]["iae_noise_free"] = ev["iae_noise_free"]
     out["designs"] = designs
     out["paper"] = {"table2": PAPER_TABLE2}
     out["events"] = state.events
@@ -302,6 +304,21 @@ def markdown(result: dict, files: dict[str, str]) -> str:
             L.append(f"| {label} | {_f(o[w], '.2f')} | {_f(t[w], '.2f')} | "
                      f"{'yes' if t[w] < o[w] else 'no'} | {_f(ratio, '.2f')} | "
                      f"{PAPER_TABLE2['original'][w]} | {PAPER_TABLE2['tuned'][w]} |")
+        if all(d.get("iae_noise_free") for d in ds.values()):
+            L.append("")
+            L.append("The IAE of a measured level includes the sensor noise: about "
+                     "sigma * sqrt(2/pi) per second of window, ~12 cm s in each 300 s window at "
+                     "0.05 cm, whatever the controller does. On the simulator the same profile "
+                     "ran again with the sensor noise off (same designs, same plant), which "
+                     "shows the controllers' own performance:")
+            L.append("")
+            L.append("| window (sensor noise off) | original | tuned | tuned better | ratio |")
+            L.append("|---|---|---|---|---|")
+            o, t = ds["original"]["iae_noise_free"], ds["tuned"]["iae_noise_free"]
+            for w, label in WINDOW_NAMES.items():
+                ratio = o[w] / t[w] if t[w] > 0 else math.inf
+                L.append(f"| {label} | {_f(o[w], '.2f')} | {_f(t[w], '.2f')} | "
+                         f"{'yes' if t[w] < o[w] else 'no'} | {_f(ratio, '.2f')} |")
         if "table2" in files:
             L.append(f"\n![Table 2 profile]({files['table2']})")
     else:

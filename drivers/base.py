@@ -237,7 +237,8 @@ def backend_class(name: str) -> type[DAQ]:
     try:
         target = BACKENDS[name]
     except KeyError:
-        raise DAQError(f"unknown DAQ backend {name!r}; choose one of {', '.join(BACKENDS)}") from None
+        raise DAQError(f"unknown DAQ backend {name!r}; "
+                       f"choose one of {', '.join(BACKENDS)}") from None
     modname, clsname = target.split(":")
     return getattr(importlib.import_module(modname), clsname)
 

@@ -89,7 +89,7 @@ class CanDAQ(DAQ):
                  bitrate: int = 500000, node: int = 1, *, period_s: float = 0.1,
                  heartbeat_timeout_s: float = 0.35, timeout_s: float | None = None,
                  open_timeout_s: float | None = None, auto_clear: str = "never",
-                 stop_on_close: bool = False, bus_kwargs: dict | None = None):
+                 stop_on_close: bool = True, bus_kwargs: dict | None = None):
         super().__init__()
         if auto_clear not in AUTO_CLEAR:
             raise ValueError(f"auto_clear must be one of {AUTO_CLEAR}, got {auto_clear!r}")
@@ -217,12 +217,17 @@ class CanDAQ(DAQ):
         if self._bus is None:
             self._is_open = False
             return
+        zeroed = False
         if self._is_open and self._link == "up":
             try:
                 self._transact(0, 0, 0)
+                zeroed = True
             except DAQError as e:
                 self._event("close", f"zeroing outputs on close failed: {e}")
-        if self.stop_on_close:
+        # NMT stop ends the node's watchdog (it runs in operational state only), so a clean
+        # exit does not leave WDT_TRIPPED latched for the next session to find; only after
+        # the outputs are known to be 0, else the watchdog stays the backstop.
+        if self.stop_on_close and zeroed:
             try:
                 self._nmt(codec.NMT_STOP)
             except DAQError as e:
@@ -322,6 +327,8 @@ class CanDAQ(DAQ):
                 self._error_frame()
                 levels = None  # whatever the error frame destroyed, the pair is broken
                 continue
+            if msg.is_remote_frame:  # another device's request for our ids: no data
+                continue
             fid = msg.arbitration_id
             if fid == ids.levels:
                 if levels is not None:
@@ -407,6 +414,8 @@ class CanDAQ(DAQ):
         self.stats.frames_rx += 1
         if msg.is_error_frame:
             self._error_frame()
+        elif msg.is_remote_frame:
+            return
         elif msg.arbitration_id == self.ids.heartbeat:
             self._on_heartbeat(bytes(msg.data))
         elif msg.arbitration_id == self.ids.levels:

@@ -153,6 +153,15 @@ class SerialDAQ(DAQ):
                 self._exchange_once((0,) * self._n_ao, self.request_timeout_s)
             except Exception as e:  # noqa: BLE001 - close must not raise
                 self._event("close", f"could not zero the outputs on close: {e}")
+            else:
+                # A clean exit disarms the watchdog once the outputs are known to be 0, so the
+                # next session does not find WDT_TRIPPED latched and cannot mistake a clean
+                # exit for a host crash. If zeroing failed, the watchdog stays armed: it is
+                # then the only thing that stops the pumps.
+                try:
+                    self._control(sc.SET_WATCHDOG, sc.pack_set_watchdog(0))
+                except Exception as e:  # noqa: BLE001
+                    self._event("close", f"could not disarm the watchdog on close: {e}")
         self._close_port()
 
     def describe(self) -> DeviceInfo:

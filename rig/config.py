@@ -60,7 +60,8 @@ class SerialConfig:
 class CanConfig:
     """TankDAQ CAN backend (python-can)."""
 
-    interface: str = _f("virtual", "python-can interface: socketcan, slcan, pcan, kvaser, virtual, ...")
+    interface: str = _f("virtual",
+                        "python-can interface: socketcan, slcan, pcan, kvaser, virtual, ...")
     channel: str = _f("tankdaq", "python-can channel, e.g. can0, /dev/ttyACM0 (slcan), or a name")
     bitrate: int = _f(500000, "bit rate in bit/s", lo=10000, hi=1000000)
     node: int = _f(1, "TankDAQ node id", lo=1, hi=15)
@@ -104,7 +105,7 @@ class DaqConfig:
 
 @dataclass(frozen=True)
 class CalibrationConfig:
-    """Counts <-> engineering units. Nominal values of the TankDAQ spec; commissioning refines them."""
+    """Counts <-> engineering units: the TankDAQ spec's nominal values until commissioning."""
 
     level_zero_counts: list = _f([410.0, 410.0, 410.0, 410.0], "ADC counts at 0 cm, per tank",
                                  lo=0, hi=4095, length=4)
@@ -133,7 +134,8 @@ class LoopConfig:
     """The hard-timed control loop."""
 
     period_s: float = _f(0.1, "sample time h in seconds", lo=0.0005, hi=10.0)
-    spin_us: float = _f(500.0, "sleep until this long before the deadline, then spin", lo=0, hi=5000)
+    spin_us: float = _f(500.0, "sleep until this long before the deadline, then spin",
+                        lo=0, hi=5000)
     priority: int = _f(80, "SCHED_FIFO priority when allowed (0 = do not ask)", lo=0, hi=99)
     cpu: int = _f(-1, "pin the loop to this core when allowed (-1 = last core)", lo=-1)
 
@@ -322,9 +324,8 @@ def _check_scalar(key: str, value: Any, f: dataclasses.Field, tp: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise bad()
         value = float(value)
-    elif tp is str:
-        if not isinstance(value, str):
-            raise bad()
+    elif tp is str and not isinstance(value, str):
+        raise bad()
     if m.get("choices") and value not in m["choices"]:
         raise bad()
     if tp in (int, float):

@@ -192,3 +192,22 @@ class DelayBuffer:
         j = (self.i - 1) % n
         self.buf[j] = x
         return self.w0 * self.buf[(j - self.d) % n] + self.w1 * self.buf[(j - self.d - 1) % n]
+
+
+# --------------------------------------------------------------------------------------------
+# Polynomials in z^-1 (coefficient arrays, lowest power first): the batch closed-loop forms of
+# rig.ift and sim.lti build their transfer functions with these.
+
+
+def poly_add(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Sum of two polynomials in z^-1 of any lengths."""
+    n = max(len(a), len(b))
+    out = np.zeros(n)
+    out[: len(a)] += a
+    out[: len(b)] += b
+    return out
+
+
+def poly_shift(p: np.ndarray, d: int) -> np.ndarray:
+    """z^-d p."""
+    return np.concatenate([np.zeros(d), np.asarray(p, dtype=float)])

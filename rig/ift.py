@@ -84,7 +84,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.signal import lfilter
 
-from rig.discrete import DelayLine, fopdt_response, lag, lag_ratio, pole
+from rig.discrete import DelayLine, fopdt_response, lag, lag_ratio, pole, poly_add, poly_shift
 from rig.errors import RigError
 
 METHODS = ("best", "ift", "paper")
@@ -183,19 +183,7 @@ def reference_for(spec: ExperimentSpec, records: Mapping[str, Record], excitatio
 
 
 # ---------------------------------------------------------------------------------------------
-# The discrete loop as polynomials in z^-1 (shared with sim.lti's batch simulation)
-
-
-def _padd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    n = max(len(a), len(b))
-    out = np.zeros(n)
-    out[: len(a)] += a
-    out[: len(b)] += b
-    return out
-
-
-def _shift(p: np.ndarray, d: int) -> np.ndarray:
-    return np.concatenate([np.zeros(d), np.asarray(p, dtype=float)])
+# The discrete loop as polynomials in z^-1 (rig.discrete.poly_add / poly_shift, as sim.lti)
 
 
 def controller_polys(k: float, T: float, tau: float, lam: float, h: float):
@@ -205,7 +193,7 @@ def controller_polys(k: float, T: float, tau: float, lam: float, h: float):
     an = pole(T, h)
     g = (1.0 - af) / (k * (1.0 - an))
     line = DelayLine.for_model(tau, T, h)
-    F_num = (1.0 - af) * _shift(np.array([line.w0, line.w1]), line.d + 1)
+    F_num = (1.0 - af) * poly_shift(np.array([line.w0, line.w1]), line.d + 1)
     return g, an, af, F_num
 
 
@@ -213,7 +201,8 @@ def fopdt_polys(k: float, T: float, tau: float, h: float) -> tuple[np.ndarray, n
     """(B, A) in z^-1 of the exact ZOH FOPDT (rig.discrete.fopdt_response)."""
     a = pole(T, h)
     line = DelayLine.for_model(tau, T, h)
-    return k * (1.0 - a) * _shift(np.array([line.w0, line.w1]), line.d + 1), np.array([1.0, -a])
+    return (k * (1.0 - a) * poly_shift(np.array([line.w0, line.w1]), line.d + 1),
+            np.array([1.0, -a]))
 
 
 def characteristic_poly(theta, lam: float, num: np.ndarray, den: np.ndarray, h: float
@@ -221,7 +210,7 @@ def characteristic_poly(theta, lam: float, num: np.ndarray, den: np.ndarray, h: 
     """Pc = [(1 - af z^-1) - F_num] A + g (1 - an z^-1) B for a plant B/A in z^-1."""
     k, T, tau = theta
     g, an, af, F_num = controller_polys(k, T, tau, lam, h)
-    return _padd(np.convolve(_padd(np.array([1.0, -af]), -F_num), den),
+    return poly_add(np.convolve(poly_add(np.array([1.0, -af]), -F_num), den),
                  g * np.convolve(np.array([1.0, -an]), num))
 
 

@@ -234,9 +234,16 @@ class ProfileRun:
         if self.fresh:
             self.ctrl.reset(reading.levels_cm[self.cv], reading.pumps_applied_v[self.mv],
                             self.y0)
+        self._first = self.fresh
 
     def step(self, t_s: float, reading: Reading) -> Command:
         y = reading.levels_cm[self.cv]
+        if self._first:
+            self._first = False
+        else:
+            # anti-windup against limits the controller was not told about (the supervisor's
+            # slew-rate limit, the board's clamp): the read-back of the previous command
+            self.ctrl.applied(reading.pumps_applied_v[self.mv])
         c = self.setpoint(t_s)
         u = self.ctrl.step(y, c)
         if self.settle:

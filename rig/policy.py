@@ -121,17 +121,16 @@ class MudePolicy:
     profile, held at the voltage it had when the run started. The controller starts
     bumplessly from the first reading (measured level, applied pump voltage).
 
-    Speed: with `fast=True` (default) each step runs `fused_mude_step`, the arithmetic of
-    rig.mude.MudeController.step inlined into one closure of plain floats (the coefficients are
-    read from the controller's own rig.discrete blocks after reset(), so the discretisation is
-    still the one of rig.discrete; tests/test_loop.py checks both give the same numbers). The
-    `controller` object is reset at start() but not advanced by the fused step.
+    Anti-windup against limits the controller was not told about (the supervisor's slew-rate
+    limit, the board's own clamp): each period the board's read-back of what it applied is fed
+    to the controller (MudeController.applied) before the next step. The command computed in
+    period k goes out with period k+1's exchange, so that read-back belongs to the previous
+    step's output.
     """
 
     def __init__(self, controller, setpoint: Profile, *, cv: int, mv: int,
-                 disturbance: Profile | None = None, dist: int | None = None, n_ao: int = 2,
-                 fast: bool = True):
-        from rig.mude import FullMude, MudeController
+                 disturbance: Profile | None = None, dist: int | None = None, n_ao: int = 2):
+        from rig.mude import MudeController
 
         if not isinstance(controller, MudeController):
             raise TypeError("controller must be a rig.mude.MudeController")
@@ -142,32 +141,30 @@ class MudePolicy:
         self.setpoint = setpoint
         self.disturbance = disturbance
         self.cv, self.mv, self.dist, self.n_ao = cv, mv, dist, n_ao
-        self.fast = fast and isinstance(controller.core, FullMude)
         self._hold = [0.0] * n_ao
+        self._first = True
 
     @classmethod
     def from_design(cls, design, *, u0: float, y0: float, u_min: float, u_max: float,
                     setpoint: Profile, cv: int, mv: int, disturbance: Profile | None = None,
-                    dist: int | None = None, n_ao: int = 2, fast: bool = True) -> MudePolicy:
+                    dist: int | None = None, n_ao: int = 2) -> MudePolicy:
         from rig.mude import MudeController
 
         ctrl = MudeController(design, u0=u0, y0=y0, u_min=u_min, u_max=u_max)
-        return cls(ctrl, setpoint, cv=cv, mv=mv, disturbance=disturbance, dist=dist, n_ao=n_ao,
-                   fast=fast)
+        return cls(ctrl, setpoint, cv=cv, mv=mv, disturbance=disturbance, dist=dist, n_ao=n_ao)
 
     def start(self, reading: Reading) -> None:
         self._hold = [float(v) for v in reading.pumps_applied_v[: self.n_ao]]
         self.controller.reset(reading.levels_cm[self.cv], reading.pumps_applied_v[self.mv],
                               self.setpoint.value(0.0))
-        # the fused closure replaces the method on this instance (one call less per period)
-        self.step = fused_mude_step(self) if self.fast else self._reference_step
+        self._first = True
 
     def step(self, t_s: float, reading: Reading) -> Command:
-        """Before start(): the reference step; start() rebinds it (see the class doc)."""
-        return self._reference_step(t_s, reading)
-
-    def _reference_step(self, t_s: float, reading: Reading) -> Command:
         ctrl = self.controller
+        if self._first:
+            self._first = False
+        else:  # what the board applied of the previous step's command
+            ctrl.applied(reading.pumps_applied_v[self.mv])
         c = self.setpoint.value(t_s)
         u = ctrl.step(reading.levels_cm[self.cv], c)
         pumps = list(self._hold)
@@ -175,73 +172,3 @@ class MudePolicy:
         if self.disturbance is not None:
             pumps[self.dist] = self.disturbance.value(t_s)
         return Command(tuple(pumps), c, ctrl.r_prime, ctrl.dhat, ctrl.u_unlimited)
-
-
-def fused_mude_step(policy: MudePolicy):
-    """policy.step as one closure: rig.mude.MudeController(FullMude).step inlined.
-
-    Same operations in the same order as FullMude.step -> IndependentMude.step (LagRatio,
-    Lag1, DelayBuffer of rig.discrete), starting from the blocks' current state.
-    """
-    ctrl = policy.controller
-    core = ctrl.core
-    inner = core.inner
-    Q = core.design.Q
-    y0, u0 = ctrl.y0, ctrl.u0
-    umin, umax = ctrl.u_min, ctrl.u_max
-    ilo, ihi, aw = inner.u_min, inner.u_max, inner.antiwindup
-    b = core._gm_pn
-    an1, ad1, g1, y1, x1 = b.an, b.ad, b.g, b.y, b.x_prev
-    b = core._gm
-    a2, c2, y2, x2 = b.a, b.c, b.y, b.x_prev
-    b = inner._c1
-    an3, ad3, g3, y3, x3 = b.an, b.ad, b.g, b.y, b.x_prev
-    b = inner._gf
-    a4, c4, y4 = b.a, b.c, b.y
-    ud = inner.u_delayed
-    dc, du = core._dl_c, inner._dl
-    n, d, w0, w1 = dc.n, dc.d, dc.w0, dc.w1
-    bufc, ic = list(dc.buf), dc.i
-    bufu, iu = list(du.buf), du.i
-    value = policy.setpoint.value
-    dist_value = policy.disturbance.value if policy.disturbance is not None else None
-    cv, mv, dist = policy.cv, policy.mv, policy.dist
-    hold = list(policy._hold)
-    two = len(hold) == 2
-
-    def step(t_s: float, reading: Reading) -> Command:
-        nonlocal y1, x1, y2, x2, y3, x3, y4, ud, ic, iu
-        c = value(t_s)
-        yd = reading.levels_cm[cv] - y0
-        cd = c - y0
-        # FullMude: gc = Gm Pn^-1 c + Q Gm Dl c
-        y1 = ad1 * y1 + g1 * (cd - an1 * x1)
-        x1 = cd
-        bufc[ic] = cd
-        dlc = w0 * bufc[(ic - d) % n] + w1 * bufc[(ic - d - 1) % n]
-        ic = (ic + 1) % n
-        y2 = a2 * y2 + c2 * x2
-        x2 = dlc
-        rp = y1 + Q * y2 - Q * yd
-        # IndependentMude: dhat = Gf Pn^-1 y - Gf Dl u_sat; u = r' - dhat
-        y3 = ad3 * y3 + g3 * (yd - an3 * x3)
-        x3 = yd
-        y4 = a4 * y4 + c4 * ud
-        dhat = y3 - y4
-        u = rp - dhat
-        us = (ilo if u < ilo else ihi if u > ihi else u) if aw else u
-        bufu[iu] = us
-        ud = w0 * bufu[(iu - d) % n] + w1 * bufu[(iu - d - 1) % n]
-        iu = (iu + 1) % n
-        ua = u + u0
-        ul = umin if ua < umin else umax if ua > umax else ua
-        if two:  # the TankDAQ: build the pair directly
-            other = hold[1 - mv] if dist_value is None else dist_value(t_s)
-            return Command((other, ul) if mv == 1 else (ul, other), c, rp, dhat, ua)
-        pumps = list(hold)
-        pumps[mv] = ul
-        if dist_value is not None:
-            pumps[dist] = dist_value(t_s)
-        return Command(tuple(pumps), c, rp, dhat, ua)
-
-    return step

@@ -63,6 +63,7 @@ from typing import Any
 from rig.errors import RigError
 from rig.ring import SampleRing
 from rig.sample import N_FIELDS, SAMPLE_FIELDS
+from rig.session import json_default
 
 APPLICATION_ID = "tankrig"  # Rerun application id: the blueprint applies only when ids match
 RING_ROWS = 1 << 16  # 65 s at 1 kHz, 109 min at 10 Hz: the worker has a lot of slack
@@ -321,20 +322,14 @@ def _abandon(proc: subprocess.Popen, ring: SampleRing) -> None:
 
 
 def _jsonable(o: Any) -> Any:
-    try:
-        import numpy as np
-
-        if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-    except ImportError:  # pragma: no cover
-        pass
-    if isinstance(o, Path):
-        return str(o)
+    """JSON for metadata: numpy and paths as the session files do, DeviceInfo-like objects
+    by their as_dict(), anything else as its str()."""
     if hasattr(o, "as_dict"):
         return o.as_dict()
-    return str(o)
+    try:
+        return json_default(o)
+    except TypeError:
+        return str(o)
 
 
 __all__ = ["Recorder", "APPLICATION_ID", "software_versions"]

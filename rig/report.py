@@ -319,6 +319,15 @@ def markdown(result: dict, files: dict[str, str]) -> str:
                 ratio = o[w] / t[w] if t[w] > 0 else math.inf
                 L.append(f"| {label} | {_f(o[w], '.2f')} | {_f(t[w], '.2f')} | "
                          f"{'yes' if t[w] < o[w] else 'no'} | {_f(ratio, '.2f')} |")
+        a_o = ds["original"].get("analysis", {}).get("iae_ld")
+        a_t = ds["tuned"].get("analysis", {}).get("iae_ld")
+        if a_o and a_t:
+            L.append("")
+            L.append(f"For reference, the design analysis (each design in its own nominal loop, "
+                     f"exact delays, ideal sensor) gives IAE_ld = {_f(a_o, '.3g')} (original) and "
+                     f"{_f(a_t, '.3g')} (tuned) per unit step of input disturbance: "
+                     f"{_f(a_o / a_t, '.2f')}x. The measured ratios above are smaller because the "
+                     "sensor's noise and 12-bit quantisation add to both designs' IAE alike.")
         if "table2" in files:
             L.append(f"\n![Table 2 profile]({files['table2']})")
     else:

@@ -28,19 +28,7 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.signal import lfilter
 
-
-def _padd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Sum of two polynomials in z^-1 (coefficient arrays of any lengths)."""
-    n = max(len(a), len(b))
-    out = np.zeros(n)
-    out[: len(a)] += a
-    out[: len(b)] += b
-    return out
-
-
-def _shift(p: np.ndarray, d: int) -> np.ndarray:
-    """z^-d p."""
-    return np.concatenate([np.zeros(d), np.asarray(p, dtype=float)])
+from rig.discrete import poly_add, poly_shift
 
 
 @dataclass(frozen=True)
@@ -127,10 +115,10 @@ class LtiPlant:
             return np.array([den[: j + 1] @ mk[j::-1] for j in range(n + 1)])
 
         num0, num1 = numerator(G0), numerator(G1)
-        num = _padd(num0, _shift(num1, 1))
+        num = poly_add(num0, poly_shift(num1, 1))
         if D != 0.0:  # y[n] also sees D times the input held at nh: u[n-d-1] if f > 0
-            num = _padd(num, D * _shift(den, 1 if f > 0 else 0))
-        num = _shift(num, d) / den[0]
+            num = poly_add(num, D * poly_shift(den, 1 if f > 0 else 0))
+        num = poly_shift(num, d) / den[0]
         return DiscretePlant(num=np.trim_zeros(num, "b"), den=den / den[0], h=h)
 
     def stepper(self, h: float) -> PlantStepper:

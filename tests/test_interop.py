@@ -298,6 +298,9 @@ def test_serial_close_leaves_the_outputs_at_zero(sdev):
     assert sdev.board.applied() == (3000, 2500)
     daq.close()
     assert sdev.board.asked == (0, 0) and sdev.board.applied() == (0, 0)
+    # and disarmed the watchdog: the next session does not find WDT_TRIPPED latched
+    time.sleep(0.7)
+    assert not sdev.board.latched & tp.WDT_TRIPPED
     daq.close()  # idempotent
 
 
@@ -316,7 +319,9 @@ def test_rig_check_against_the_third_party_serial_device(sdev, tmp_path):
     # the levels are the mean of n samples the device produced with the pumps at 0, before
     # close() zeroed the outputs once more. On a clean link those are all of them; when an
     # attempt timed out on a loaded machine the device answered it too, so look for the n.
-    assert sdev.received[-1] == (tp.EXCHANGE, sdev.log[-1].seq, bytes(4))
+    # close(): the zeroing EXCHANGE, then SET_WATCHDOG 0 (a clean exit disarms the watchdog)
+    assert sdev.received[-2] == (tp.EXCHANGE, sdev.log[-1].seq, bytes(4))
+    assert sdev.received[-1][0] == tp.SET_WATCHDOG and sdev.received[-1][2] == bytes(2)
     sampled = [s for s in sdev.log if s.asked == (0, 0)][:-1]
     n = out["samples"]
     link = out["link"]

@@ -38,11 +38,11 @@ def make_loop(cfg, daq, clock=None, sink=None, **kw):
                        clock=clock or VirtualClock(), sink=sink or MemorySink(), **kw)
 
 
-def mude_policy(setpoint="0:14,20:16", fast=True, disturbance=None):
+def mude_policy(setpoint="0:14,20:16", disturbance=None):
     return MudePolicy.from_design(DESIGN, u0=1.75, y0=14.0, u_min=0.0, u_max=12.0,
                                   setpoint=Profile.parse(setpoint), cv=1, mv=1,
                                   disturbance=Profile.parse(disturbance) if disturbance else None,
-                                  dist=0 if disturbance else None, fast=fast)
+                                  dist=0 if disturbance else None)
 
 
 def test_virtual_run_records_every_period_with_one_period_output_delay():
@@ -80,18 +80,25 @@ def test_virtual_run_records_every_period_with_one_period_output_delay():
     assert daq.board.ao == [0, 0]
 
 
-def test_fused_mude_step_equals_the_reference_controller():
-    cfg, daq_a = rig()
-    _, daq_b = rig()
-    runs = []
-    for daq, fast in ((daq_a, True), (daq_b, False)):
-        res = make_loop(cfg, daq).run(mude_policy("0:14,10:17,40:13", fast=fast,
-                                                  disturbance="0:0,25:1.5"), duration_s=60.0)
-        runs.append(res.columns)
-    a, b = runs
-    for name in ("pump2_cmd_v", "u", "dhat", "r_prime", "level2_cm", "pump1_cmd_v"):
-        np.testing.assert_allclose(a[name], b[name], rtol=0, atol=1e-9, err_msg=name)
-    assert a["pump1_cmd_v"][a["t_s"] >= 25].min() == pytest.approx(1.5)
+def test_mude_policy_drives_the_controller_and_the_disturbance_pump():
+    from rig.mude import MudeController
+
+    cfg, daq = rig()
+    res = make_loop(cfg, daq).run(mude_policy("0:14,10:17,40:13", disturbance="0:0,25:1.5"),
+                                  duration_s=60.0)
+    c = res.columns
+    assert c["pump1_cmd_v"][c["t_s"] >= 25].min() == pytest.approx(1.5)
+    assert (c["pump1_cmd_v"][c["t_s"] < 25] == 0).all()
+    # replaying the recorded levels and read-backs through a fresh controller gives the
+    # recorded commands: the policy is the controller, fed what the board applied
+    ctrl = MudeController(DESIGN, u0=1.75, y0=14.0, u_min=0.0, u_max=12.0)
+    ctrl.reset(c["level2_cm"][0], c["pump2_applied_v"][0], 14.0)
+    for i in range(len(c["t_s"])):
+        if i:
+            ctrl.applied(c["pump2_applied_v"][i])
+        ctrl.step(c["level2_cm"][i], c["setpoint_cm"][i])
+        assert ctrl.u_unlimited == pytest.approx(c["u"][i], abs=1e-12), i
+        assert ctrl.dhat == pytest.approx(c["dhat"][i], abs=1e-12)
 
 
 def test_virtual_runs_are_deterministic_and_chain_bumplessly():

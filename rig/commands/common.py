@@ -121,12 +121,12 @@ def human(args: argparse.Namespace, *lines: str) -> None:
 
 def emit(args: argparse.Namespace, result: dict, text: str | None = None) -> None:
     """The command's result: one JSON object on stdout with --json, else the human text."""
-    from rig.session import _json_default
+    from rig.session import json_default
 
     if getattr(args, "json", False):
         if text:
             print(text, file=sys.stderr)
-        json.dump(result, sys.stdout, default=_json_default)
+        json.dump(result, sys.stdout, default=json_default)
         sys.stdout.write("\n")
         sys.stdout.flush()
     elif text:
@@ -138,7 +138,8 @@ def parse_triple(text: str, what: str = "k,T,tau") -> tuple[float, float, float]
     try:
         parts = [float(x) for x in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {what} as three numbers, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected {what} as three numbers, got {text!r}") from None
     if len(parts) != 3 or not all(x > 0 for x in parts):
         raise argparse.ArgumentTypeError(f"expected {what} as three positive numbers, got {text!r}")
     return parts[0], parts[1], parts[2]

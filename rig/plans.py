@@ -74,19 +74,27 @@ class Rig:
         return res.columns[f"level{self.cv + 1}_cm"]
 
 
-def uniform(cols: dict[str, np.ndarray], h: float) -> dict[str, np.ndarray]:
+def uniform(cols: dict[str, np.ndarray], h: float, n: int | None = None
+            ) -> dict[str, np.ndarray]:
     """The record on the full time grid of period h. A period whose exchange failed (a link
     glitch the loop rode through) has no row; the fits and the IFT need uniform samples:
     levels are interpolated, everything else (commands, r', dhat) holds its previous value,
-    as the rig did. A record without gaps is returned as it is."""
+    as the rig did. With n, the grid is exactly periods 0..n-1 (a glitch in the first or
+    last period still gives n samples; missing ends hold the nearest row). A record without
+    gaps is returned as it is."""
     t = cols["t_s"]
     if len(t) < 2:
         return cols
     k = np.round(t / h).astype(np.int64)
-    if k[-1] - k[0] == len(k) - 1:
-        return cols
-    grid = np.arange(k[0], k[-1] + 1)
-    prev = np.searchsorted(k, grid, side="right") - 1
+    if n is None:
+        if k[-1] - k[0] == len(k) - 1:
+            return cols
+        grid = np.arange(k[0], k[-1] + 1)
+    else:
+        if len(k) >= n and k[0] == 0 and k[n - 1] == n - 1:
+            return {name: v[:n] for name, v in cols.items()}
+        grid = np.arange(n)
+    prev = np.clip(np.searchsorted(k, grid, side="right") - 1, 0, len(k) - 1)
     out = {}
     for name, v in cols.items():
         if name.startswith("level"):
@@ -230,12 +238,14 @@ class _Experiment(IndependentLoop):
         return {"n_pre": self.n_pre, "settled_y": s["y"], "settled_dhat": s["dhat"]}
 
 
-def ift_record(rig: Rig, res: ExperimentResult, u0: float, scale: float, n_pre: int):
-    """The ift.Record of one experiment: after the pre-roll, in deviation from the mean
-    level and dhat over the pre-roll (the loop at rest at y0)."""
+def ift_record(rig: Rig, res: ExperimentResult, u0: float, scale: float, n_pre: int,
+               n: int):
+    """The ift.Record of one experiment: the n samples after the pre-roll, in deviation from
+    the mean level and dhat over the pre-roll (the loop at rest at y0). Every experiment of
+    an iteration has the same n samples, whatever periods a link glitch cost."""
     from rig import ift
 
-    c = uniform(res.columns, rig.h)
+    c = uniform(res.columns, rig.h, n_pre + n)
     y_all = c[f"level{rig.cv + 1}_cm"]
     yb = float(np.mean(y_all[:n_pre])) if n_pre else float(y_all[0])
     db = float(np.mean(c["dhat"][:n_pre])) if n_pre else float(c["dhat"][0])
@@ -395,7 +405,7 @@ def run_ift(rig: Rig, theta0: tuple[float, float, float], u0: float, iterations:
                                    duration_s=(n_pre + len(r)) * rig.h + rig.h,
                                    settle_timeout_s=op.settle_timeout_s,
                                    label=f"IFT iteration {i} {spec.name}", must_finish=True)
-            records[spec.name] = ift_record(rig, res, u0, scale, n_pre)
+            records[spec.name] = ift_record(rig, res, u0, scale, n_pre, len(r))
         step = ift.ift_step(theta, records, h=rig.h, lam=lam, method=tu.method, iteration=i,
                             previous=previous, max_step=tu.max_step)
         d = step.as_dict()

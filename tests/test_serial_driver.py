@@ -488,9 +488,11 @@ def test_100hz_for_60s_no_crc_error_no_timeout(tmp_path):
     board = TankDAQBoard(plant())  # free-running: the plant follows the wall clock
     period, n = 0.01, 6000
     failures: list[str] = []
-    with SerialDevice(board, link_dir=tmp_path, record=True, priority=70) as dev, \
-            SerialDAQ(port=dev.port, period_s=period, watchdog_ms=100) as daq, fifo(60), \
-            no_gc_pauses():
+    # the collection comes first: after the rest of the suite it can outlast the 100 ms
+    # watchdog that opening the DAQ arms
+    with no_gc_pauses(), \
+            SerialDevice(board, link_dir=tmp_path, record=True, priority=70) as dev, \
+            SerialDAQ(port=dev.port, period_s=period, watchdog_ms=100) as daq, fifo(60):
         t_start = time.monotonic()
         rtts, t_dev = [], []
         for i in range(n):

@@ -164,6 +164,15 @@ def test_uniform_fills_missing_periods():
     assert np.allclose(u["level2_cm"], np.arange(9))  # interpolated
     assert list(u["r_prime"]) == [0, 10, 20, 20, 40, 50, 50, 50, 80]  # held
     assert uniform({"t_s": np.arange(5) * h, "x": np.ones(5)}, h)["x"] is not None
+    # on a fixed grid of n periods, missing first and last periods hold the nearest row
+    k = np.array([1, 2, 4, 5])
+    cols = {"t_s": k * h, "level2_cm": k * 1.0, "r_prime": k * 10.0}
+    u = uniform(cols, h, 7)
+    assert np.allclose(u["t_s"], np.arange(7) * h)
+    assert list(u["level2_cm"]) == [1, 1, 2, 3, 4, 5, 5]
+    assert list(u["r_prime"]) == [10, 10, 20, 20, 40, 50, 50]
+    full = {"t_s": np.arange(9) * h, "x": np.arange(9.0)}
+    assert list(uniform(full, h, 6)["x"]) == [0, 1, 2, 3, 4, 5]  # longer: cut to n
 
 
 DEV = {"tuning.iterations": 1}

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 from drivers.calibration import Reading
 from rig.mude import MudeController, MudeDesign
-from rig.policy import Command
+from rig.policy import Command, feed_back
 
 NAN = math.nan
 
@@ -234,7 +234,8 @@ class ProfileRun:
         if self.fresh:
             self.ctrl.reset(reading.levels_cm[self.cv], reading.pumps_applied_v[self.mv],
                             self.y0)
-        self._first = self.fresh
+        self._first = True  # a continued run: its first read-back is the settle phase's
+        self._sent = 0.0
 
     def step(self, t_s: float, reading: Reading) -> Command:
         y = reading.levels_cm[self.cv]
@@ -243,9 +244,9 @@ class ProfileRun:
         else:
             # anti-windup against limits the controller was not told about (the supervisor's
             # slew-rate limit, the board's clamp): the read-back of the previous command
-            self.ctrl.applied(reading.pumps_applied_v[self.mv])
+            feed_back(self.ctrl, self._sent, reading.pumps_applied_v[self.mv])
         c = self.setpoint(t_s)
-        u = self.ctrl.step(y, c)
+        u = self._sent = self.ctrl.step(y, c)
         if self.settle:
             d = 0.0
             done = self.detector.push(y) and t_s >= self.min_s

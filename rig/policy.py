@@ -113,6 +113,19 @@ class Profile:
         return ",".join(f"{t:g}:{v:g}" for t, v in zip(self.times, self.values, strict=True))
 
 
+# Below this, a read-back differs from the command by the DAC's rounding only (12 V / 4095
+# counts = 2.9 mV): nothing the controller needs to hear about.
+DAC_ROUNDING_V = 0.005
+
+
+def feed_back(ctrl, sent: float, applied: float) -> None:
+    """Tell a MudeController what the plant really got for its last command when that is not
+    what it sent (the supervisor's slew limit, the board's clamp): see MudeController.applied.
+    """
+    if applied - sent > DAC_ROUNDING_V or sent - applied > DAC_ROUNDING_V:
+        ctrl.applied(applied)
+
+
 class MudePolicy:
     """Closed-loop full MUDE on one tank and one pump, with set-point and disturbance profiles.
 
@@ -143,6 +156,7 @@ class MudePolicy:
         self.cv, self.mv, self.dist, self.n_ao = cv, mv, dist, n_ao
         self._hold = [0.0] * n_ao
         self._first = True
+        self._sent = 0.0
 
     @classmethod
     def from_design(cls, design, *, u0: float, y0: float, u_min: float, u_max: float,
@@ -164,9 +178,9 @@ class MudePolicy:
         if self._first:
             self._first = False
         else:  # what the board applied of the previous step's command
-            ctrl.applied(reading.pumps_applied_v[self.mv])
+            feed_back(ctrl, self._sent, reading.pumps_applied_v[self.mv])
         c = self.setpoint.value(t_s)
-        u = ctrl.step(reading.levels_cm[self.cv], c)
+        u = self._sent = ctrl.step(reading.levels_cm[self.cv], c)
         pumps = list(self._hold)
         pumps[self.mv] = u
         if self.disturbance is not None:

@@ -82,6 +82,7 @@ def test_virtual_run_records_every_period_with_one_period_output_delay():
 
 def test_mude_policy_drives_the_controller_and_the_disturbance_pump():
     from rig.mude import MudeController
+    from rig.policy import feed_back
 
     cfg, daq = rig()
     res = make_loop(cfg, daq).run(mude_policy("0:14,10:17,40:13", disturbance="0:0,25:1.5"),
@@ -93,10 +94,11 @@ def test_mude_policy_drives_the_controller_and_the_disturbance_pump():
     # recorded commands: the policy is the controller, fed what the board applied
     ctrl = MudeController(DESIGN, u0=1.75, y0=14.0, u_min=0.0, u_max=12.0)
     ctrl.reset(c["level2_cm"][0], c["pump2_applied_v"][0], 14.0)
+    sent = 0.0
     for i in range(len(c["t_s"])):
         if i:
-            ctrl.applied(c["pump2_applied_v"][i])
-        ctrl.step(c["level2_cm"][i], c["setpoint_cm"][i])
+            feed_back(ctrl, sent, c["pump2_applied_v"][i])
+        sent = ctrl.step(c["level2_cm"][i], c["setpoint_cm"][i])
         assert ctrl.u_unlimited == pytest.approx(c["u"][i], abs=1e-12), i
         assert ctrl.dhat == pytest.approx(c["dhat"][i], abs=1e-12)
 

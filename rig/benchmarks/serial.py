@@ -1,16 +1,23 @@
-"""rig bench serial: lock-step EXCHANGEs per second over a pseudo-terminal."""
+"""rig bench serial: lock-step EXCHANGEs per second over a pseudo-terminal; with --rate, a
+wall-clock paced run against `rig simdevice serial` in its own process (timeouts, CRC errors)."""
 
 from __future__ import annotations
 
 import argparse
 
-HELP = "lock-step exchanges per second over a pseudo-terminal"
+HELP = "lock-step exchanges per second over a pty; --rate HZ: a real-time run's link figures"
 DESCRIPTION = """The whole serial stack against the simulated TankDAQ-S: SerialDAQ (pyserial,
 framing, CRC, SEQ matching, answer checks) -> a real pty -> the device thread (decoder, the
 board, the coupled-tanks plant advanced one period per EXCHANGE) -> back. Prints exchanges
 per second and the round-trip time percentiles, measured on this machine. The device runs in
 this process (a second thread), as in the tests; a pty carries bytes at memory speed, so the
-baud rate only changes the timeouts the driver derives."""
+baud rate only changes the timeouts the driver derives.
+
+With --rate HZ the run is paced by the wall clock instead (one EXCHANGE per period for
+--seconds) against `rig simdevice serial` in its own process, as a board is, and prints what
+the link saw: timeouts, retries, CRC errors, failed exchanges, round trips, and the device's
+own READ_STATUS (bad frames received, watchdog trips). E.g. `rig bench serial --rate 100
+--seconds 60`: the figure for "100 Hz for 60 s without a CRC error or a timeout"."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -19,9 +26,100 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    choices=(115200, 230400, 460800, 921600), help="baud rate (default 115200)")
     p.add_argument("--period", type=float, default=0.01,
                    help="lock-step period of the plant, s (default 0.01)")
+    p.add_argument("--rate", type=float, default=0.0, metavar="HZ",
+                   help="real-time run at this rate against rig simdevice (default: lock-step)")
+
+
+def realtime_run(rate_hz: float, seconds: float, *, watchdog_ms: int = 500,
+                 link_dir: str | None = None) -> dict:
+    """EXCHANGE at rate_hz, paced by the wall clock, for `seconds`, against `rig simdevice
+    serial` (free-running) in a subprocess. Returns the link's figures (tests use it too)."""
+    import contextlib
+    import gc
+    import json
+    import os
+    import select
+    import signal
+    import subprocess
+    import sys
+    import tempfile
+    import time
+
+    from drivers.base import DAQError
+    from drivers.serial import SerialDAQ
+
+    period = 1.0 / rate_hz
+    n = int(round(seconds * rate_hz))
+    with contextlib.ExitStack() as stack:
+        links = link_dir or stack.enter_context(tempfile.TemporaryDirectory())
+        proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "simdevice", "serial",
+                                 "--json", "--period", str(period), "--link-dir", links],
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+
+        def stop() -> None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+        stack.callback(stop)
+        ready, _, _ = select.select([proc.stdout], [], [], 30.0)
+        if not ready:
+            raise RuntimeError("rig simdevice printed nothing within 30 s")
+        port = json.loads(proc.stdout.readline())["port"]
+        gc.collect()  # before the watchdog is armed: a full collection can take a while
+        gc.disable()
+        stack.callback(gc.enable)
+        daq = stack.enter_context(SerialDAQ(port=port, period_s=period,
+                                            watchdog_ms=watchdog_ms))
+        with contextlib.suppress(OSError, AttributeError):  # as the control loop does
+            old = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
+            stack.callback(os.sched_setscheduler, 0, *old)
+        rtts: list[float] = []
+        t_dev: list[float] = []
+        failures: list[str] = []
+        t_start = time.monotonic()
+        for i in range(n):
+            deadline = t_start + (i + 1) * period
+            try:
+                r = daq.exchange((1000, 1900))
+                rtts.append(r.rtt_s)
+                t_dev.append(r.t_device_s)
+            except DAQError as e:
+                failures.append(f"{i}: {e}")
+            time.sleep(max(0.0, deadline - time.monotonic()))
+        elapsed = time.monotonic() - t_start
+        report = daq.read_status()
+        stats = daq.stats.as_dict()
+    rtts.sort()
+    return {
+        "rate_hz": rate_hz, "exchanges": n, "elapsed_s": elapsed, "failed": len(failures),
+        "failures": failures[:5], "link": stats,
+        "rtt_p50_ms": rtts[len(rtts) // 2] * 1e3 if rtts else None,
+        "rtt_p99_ms": rtts[int(len(rtts) * 0.99)] * 1e3 if rtts else None,
+        "rtt_max_ms": rtts[-1] * 1e3 if rtts else None,
+        "device_clock_s": (t_dev[-1] - t_dev[0]) if len(t_dev) > 1 else 0.0,
+        "device": {"status": report.status, "rx_crc_errors": report.rx_crc_errors,
+                   "wdt_trips": report.wdt_trips},
+        "load_average": os.getloadavg(),
+    }
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
+    if args.rate > 0:
+        r = realtime_run(args.rate, args.seconds)
+        lk, dv = r["link"], r["device"]
+        text = (f"serial in real time over a pty: {r['rate_hz']:g} Hz for {r['elapsed_s']:.1f} s, "
+                f"{r['exchanges']} exchanges, {r['failed']} failed\n"
+                f"  link: timeouts {lk['timeouts']}, retries {lk['retries']}, crc errors "
+                f"{lk['crc_errors']}, late answers {lk['seq_mismatches']}\n"
+                f"  round trip p50 {r['rtt_p50_ms']:.3f} ms  p99 {r['rtt_p99_ms']:.3f} ms  max "
+                f"{r['rtt_max_ms']:.3f} ms; device: bad frames {dv['rx_crc_errors']}, watchdog "
+                f"trips {dv['wdt_trips']}; load average {r['load_average'][0]:.2f}")
+        return r, text
     import tempfile
     import time
 

@@ -176,6 +176,22 @@ def plot_theta(path: Path, theta: list[list[float]]) -> None:
     plt.close(fig)
 
 
+def _iae_table(head: str, o: dict, t: dict, *, paper: bool = False) -> list[str]:
+    """Table 2 rows: the two designs' IAE per window, whether tuned is better, the ratio
+    (and the paper's figures)."""
+    cols = "| original | tuned | tuned better | ratio |"
+    rows = [f"| {head} {cols}" + (" paper original | paper tuned |" if paper else ""),
+            "|---|---|---|---|---|" + ("---|---|" if paper else "")]
+    for w, label in WINDOW_NAMES.items():
+        ratio = o[w] / t[w] if t[w] > 0 else math.inf
+        row = (f"| {label} | {_f(o[w], '.2f')} | {_f(t[w], '.2f')} | "
+               f"{'yes' if t[w] < o[w] else 'no'} | {_f(ratio, '.2f')} |")
+        if paper:
+            row += f" {PAPER_TABLE2['original'][w]} | {PAPER_TABLE2['tuned'][w]} |"
+        rows.append(row)
+    return rows
+
+
 def plot_table2(path: Path, runs: dict[str, dict], cv: int, mv: int, dist: int) -> None:
     plt = _plt()
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
@@ -295,15 +311,7 @@ def markdown(result: dict, files: dict[str, str]) -> str:
     L.append("")
     L.append("## Table 2: evaluation on the rig (IAE, cm s, on the measured level)")
     if ds and all(d.get("iae") for d in ds.values()):
-        L.append("| window | original | tuned | tuned better | ratio | paper original | "
-                 "paper tuned |")
-        L.append("|---|---|---|---|---|---|---|")
-        o, t = ds["original"]["iae"], ds["tuned"]["iae"]
-        for w, label in WINDOW_NAMES.items():
-            ratio = o[w] / t[w] if t[w] > 0 else math.inf
-            L.append(f"| {label} | {_f(o[w], '.2f')} | {_f(t[w], '.2f')} | "
-                     f"{'yes' if t[w] < o[w] else 'no'} | {_f(ratio, '.2f')} | "
-                     f"{PAPER_TABLE2['original'][w]} | {PAPER_TABLE2['tuned'][w]} |")
+        L += _iae_table("window", ds["original"]["iae"], ds["tuned"]["iae"], paper=True)
         if all(d.get("iae_noise_free") for d in ds.values()):
             L.append("")
             L.append("The IAE of a measured level includes the sensor noise: about "
@@ -312,13 +320,8 @@ def markdown(result: dict, files: dict[str, str]) -> str:
                      "ran again with the sensor noise off (same designs, same plant), which "
                      "shows the controllers' own performance:")
             L.append("")
-            L.append("| window (sensor noise off) | original | tuned | tuned better | ratio |")
-            L.append("|---|---|---|---|---|")
-            o, t = ds["original"]["iae_noise_free"], ds["tuned"]["iae_noise_free"]
-            for w, label in WINDOW_NAMES.items():
-                ratio = o[w] / t[w] if t[w] > 0 else math.inf
-                L.append(f"| {label} | {_f(o[w], '.2f')} | {_f(t[w], '.2f')} | "
-                         f"{'yes' if t[w] < o[w] else 'no'} | {_f(ratio, '.2f')} |")
+            L += _iae_table("window (sensor noise off)", ds["original"]["iae_noise_free"],
+                            ds["tuned"]["iae_noise_free"])
         a_o = ds["original"].get("analysis", {}).get("iae_ld")
         a_t = ds["tuned"].get("analysis", {}).get("iae_ld")
         if a_o and a_t:

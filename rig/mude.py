@@ -147,6 +147,7 @@ class FullMude:
         self._gm_pn = LagRatio(T_num=d.T, T_den=d.Tm, h=d.h, gain=1.0 / d.k)  # Gm Pn^-1
         self._gm = Lag1(d.Tm, d.h)  # Gm
         self._dl_c = DelayBuffer(self.inner.line)  # e^{-tau s} on the set-point path
+        self._Q = d.Q  # (a property of the design: computed once, not every period)
 
     def reset(self, y: float = 0.0, u: float = 0.0, c: float | None = None) -> None:
         """Steady state at output y, input u and set-point c (default c = y)."""
@@ -157,8 +158,9 @@ class FullMude:
         self._gm.reset(c)
 
     def step(self, y: float, c: float) -> float:
-        gc = self._gm_pn.step(c) + self.design.Q * self._gm.step(self._dl_c.step(c))
-        return self.inner.step(y, gc - self.design.Q * y)
+        Q = self._Q
+        gc = self._gm_pn.step(c) + Q * self._gm.step(self._dl_c.step(c))
+        return self.inner.step(y, gc - Q * y)
 
     def applied(self, u_applied: float) -> None:
         """See IndependentMude.applied (deviation units)."""
@@ -193,6 +195,8 @@ class MudeController:
         cls = IndependentMude if independent else FullMude
         self.core = cls(design, u_min=u_min - u0, u_max=u_max - u0, antiwindup=antiwindup)
         self.independent = independent
+        self._inner = self.core if independent else self.core.inner  # holds r', dhat, u
+        self._ref0 = u0 if independent else y0  # the reference's operating-point value
 
     @property
     def design(self) -> MudeDesign:
@@ -207,8 +211,7 @@ class MudeController:
                             None if setpoint is None else setpoint - self.y0)
 
     def step(self, y: float, reference: float) -> float:
-        ref = reference - (self.u0 if self.independent else self.y0)
-        u = self.core.step(y - self.y0, ref) + self.u0
+        u = self.core.step(y - self.y0, reference - self._ref0) + self.u0
         return self.u_min if u < self.u_min else self.u_max if u > self.u_max else u
 
     def applied(self, u_applied: float) -> None:
@@ -218,13 +221,12 @@ class MudeController:
 
     @property
     def r_prime(self) -> float:
-        return self.core.r_prime
+        return self._inner.r_prime
 
     @property
     def dhat(self) -> float:
-        return self.core.dhat
+        return self._inner.dhat
 
     @property
     def u_unlimited(self) -> float:
-        c = self.core.inner if isinstance(self.core, FullMude) else self.core
-        return c.u + self.u0
+        return self._inner.u + self.u0

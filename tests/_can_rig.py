@@ -54,3 +54,28 @@ def check_reading(r: RawReading, t0_steps: int, ao: tuple[int, int]) -> int:
     assert r.status == 0, r
     assert r.ao_applied == ao, r
     return step
+
+
+def exchange_through_faults(daq, n: int) -> tuple[int, int, float]:
+    """n exchanges with changing commands, each answer checked exactly (check_reading) and
+    in order; returns (answered, failed with DeviceSilent, longest exchange in s)."""
+    import time
+
+    from drivers.base import DeviceSilent
+
+    good = failed = 0
+    longest, last_step = 0.0, 0
+    for i in range(n):
+        ao = (100 + i % 50, 200)
+        t = time.perf_counter()
+        try:
+            r = daq.exchange(ao)
+        except DeviceSilent:
+            failed += 1
+        else:
+            step = check_reading(r, 0, ao)
+            assert step > last_step
+            last_step = step
+            good += 1
+        longest = max(longest, time.perf_counter() - t)
+    return good, failed, longest

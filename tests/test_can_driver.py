@@ -10,7 +10,7 @@ import time
 
 import can
 import pytest
-from _can_rig import channel_name, check_reading, make_board
+from _can_rig import channel_name, check_reading, exchange_through_faults, make_board
 
 from drivers import can_codec as codec
 from drivers.base import DeviceSilent, LinkLost, PortAbsent, Status
@@ -64,21 +64,8 @@ def test_every_fault_counted_and_no_corrupt_reading_reaches_the_caller():
             CanDAQ(channel=ch, period_s=0.05) as daq:
         board.faults.corrupt_prob = 0.01
         board.faults.drop_prob = 0.01
-        n, good, failed, longest = 3000, 0, 0, 0.0
-        last_step = 0
-        for i in range(n):
-            ao = (100 + i % 50, 200)
-            t = time.perf_counter()
-            try:
-                r = daq.exchange(ao)
-            except DeviceSilent:
-                failed += 1
-            else:
-                step = check_reading(r, 0, ao)
-                assert step > last_step
-                last_step = step
-                good += 1
-            longest = max(longest, time.perf_counter() - t)
+        n = 3000
+        good, failed, longest = exchange_through_faults(daq, n)
         s, inj = daq.stats, node.injected
     assert inj["dropped"] > 10 and inj["corrupt_status"] > 5 and inj["corrupt_levels"] > 5
     assert s.crc_errors == inj["corrupt_status"]

@@ -9,7 +9,7 @@ import time
 import can
 import pytest
 import serial
-from _can_rig import channel_name, check_reading, make_board
+from _can_rig import channel_name, check_reading, exchange_through_faults, make_board
 
 from drivers import can_codec as codec
 from drivers.base import DeviceSilent, LinkLost, Status
@@ -131,19 +131,8 @@ def test_faults_over_slcan_counted_and_never_handed_out(slcan_rig):
     board, node, daq, adapter = slcan_rig
     board.faults.corrupt_prob = 0.01
     board.faults.drop_prob = 0.01
-    n, failed, longest, last_step = 2000, 0, 0.0, 0
-    for i in range(n):
-        ao = (100 + i % 50, 200)
-        t = time.perf_counter()
-        try:
-            r = daq.exchange(ao)
-        except DeviceSilent:
-            failed += 1
-        else:
-            step = check_reading(r, 0, ao)
-            assert step > last_step
-            last_step = step
-        longest = max(longest, time.perf_counter() - t)
+    good, failed, longest = exchange_through_faults(daq, 2000)
+    assert good + failed == 2000
     s, inj = daq.stats, node.injected
     assert inj["dropped"] > 5 and inj["corrupt_status"] > 3 and inj["corrupt_levels"] > 3
     assert s.crc_errors == inj["corrupt_status"]

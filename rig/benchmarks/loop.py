@@ -92,6 +92,26 @@ def start_rerun_server(stack: contextlib.ExitStack) -> str:
     return f"rerun+http://127.0.0.1:{port}/proxy"
 
 
+def open_bench_rig(stack: contextlib.ExitStack, args: argparse.Namespace, cfg, name: str, *,
+                   realtime: bool, live_url: str = ""):
+    """The sim DAQ (open) and the sink of a loop benchmark: the real recorder writing
+    NAME.mcap into --keep DIR (or a temporary directory), streaming live when live_url is
+    given; a MemorySink with --no-record. Both are closed by `stack`."""
+    from drivers.base import daq_from_config
+    from rig.sink import MemorySink
+
+    out_dir = args.keep or stack.enter_context(tempfile.TemporaryDirectory(prefix="rigbench"))
+    daq = daq_from_config(cfg, realtime=realtime)
+    info = daq.open()
+    stack.callback(daq.close)
+    if args.no_record:
+        return daq, MemorySink()
+    from rig.record import Recorder
+
+    return daq, Recorder.start(out_dir, name, cfg=cfg, device=info, live=bool(live_url),
+                               live_url=live_url)
+
+
 def bench_policy(cfg, h: float):
     """MUDE with the paper's tuned coupled-tanks model at this sample time, set-point y0."""
     from rig.mude import MudeDesign
@@ -190,12 +210,10 @@ def bare_loop(h: float, duration_s: float, spin_s: float, cfg) -> dict:
 def run(args: argparse.Namespace):
     import numpy as np
 
-    from drivers.base import daq_from_config
     from drivers.calibration import Calibration
     from rig.clock import WallClock
     from rig.commands.common import resolve_config
     from rig.loop import ControlLoop
-    from rig.sink import MemorySink
 
     if not args.rate > 0:
         raise ValueError("--rate must be > 0")
@@ -208,21 +226,12 @@ def run(args: argparse.Namespace):
     naive_s = args.naive_duration if args.naive_duration is not None else min(args.duration, 10)
 
     with contextlib.ExitStack() as stack:
-        out_dir = args.keep or stack.enter_context(tempfile.TemporaryDirectory(prefix="rigbench"))
-        daq = daq_from_config(cfg, realtime=True)
-        info = daq.open()
-        stack.callback(daq.close)
-        if args.no_record:
-            sink = MemorySink()
-        else:
-            from rig.record import Recorder
-
-            live = not args.no_live
-            live_url = ""
-            if live:
-                live_url = args.live_url or start_rerun_server(stack)
-            sink = Recorder.start(out_dir, "bench_loop", cfg=cfg, device=info, live=live,
-                                  live_url=live_url)
+        live_url = ""
+        if not args.no_record and not args.no_live:
+            live_url = args.live_url or start_rerun_server(stack)
+        daq, sink = open_bench_rig(stack, args, cfg, "bench_loop", realtime=True,
+                                   live_url=live_url)
+        if not args.no_record:
             time.sleep(1.0)  # let the recorder process (and its live sink) start up first
         loop = ControlLoop(daq, cal, cfg, clock=WallClock(spin_s=spin_us * 1e-6), sink=sink)
         # the free-running plant integrates all the time since its last exchange in the next

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import tempfile
 import time
 
 HELP = "virtual-time periods per second (MUDE + nonlinear tanks + recording)"
@@ -28,29 +27,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace):
-    from drivers.base import daq_from_config
     from drivers.calibration import Calibration
-    from rig.benchmarks.loop import bench_policy
+    from rig.benchmarks.loop import bench_policy, open_bench_rig
     from rig.clock import VirtualClock
     from rig.commands.common import resolve_config
     from rig.loop import ControlLoop
-    from rig.sink import MemorySink
 
     cfg = resolve_config(args, {"daq.backend": "sim"})
     h = cfg.loop.period_s
     n = max(1, args.periods)
     profile_text = ""
     with contextlib.ExitStack() as stack:
-        out_dir = args.keep or stack.enter_context(tempfile.TemporaryDirectory(prefix="rigbench"))
-        daq = daq_from_config(cfg, realtime=False)
-        info = daq.open()
-        stack.callback(daq.close)
-        if args.no_record:
-            sink = MemorySink()
-        else:
-            from rig.record import Recorder
-
-            sink = Recorder.start(out_dir, "bench_virtual", cfg=cfg, device=info)
+        daq, sink = open_bench_rig(stack, args, cfg, "bench_virtual", realtime=False)
         loop = ControlLoop(daq, Calibration.from_config(cfg.calibration), cfg,
                            clock=VirtualClock(), sink=sink)
         policy = bench_policy(cfg, h)

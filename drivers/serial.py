@@ -503,6 +503,18 @@ class SerialDAQ(DAQ):
             while True:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
+                    # Past the deadline, but this process may have been descheduled while
+                    # the answer arrived in time: take what the OS already holds before
+                    # calling it a timeout (a non-blocking read, not more waiting).
+                    for _ in range(_DRAIN_READS):  # (socket:// reports 1 byte at a time)
+                        waiting = ser.in_waiting
+                        if not waiting:
+                            break
+                        answer = self._account(dec.feed(ser.read(waiting)), seq, name,
+                                               also_seq)
+                        if answer is not None:
+                            self._count_garbage(garbage0, crc0, name)
+                            return self._check_type(answer, want, name)
                     answer = self._account(dec.flush(), seq, name, also_seq)
                     self._count_garbage(garbage0, crc0, name)
                     if answer is not None:
@@ -585,6 +597,11 @@ class SerialDAQ(DAQ):
 
     def _crc_failed(self, name: str) -> _AttemptFailed:
         return _AttemptFailed(ProtocolError(f"answer to {name} from {self.port} failed its CRC"))
+
+
+# Non-blocking reads after a deadline: enough for an answer that arrived whole, bounded so a
+# line streaming garbage cannot hold the caller.
+_DRAIN_READS = 64
 
 
 def _needed(dec: sc.FrameDecoder) -> int:

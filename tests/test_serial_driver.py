@@ -338,6 +338,38 @@ def test_watchdog_trips_when_the_host_stalls(daq, board):
     assert daq.exchange((500, 900)).ao_applied == (500, 900)
 
 
+
+class _DescheduledAfterWrite:
+    """The real pty port, but the OS takes the driver's CPU away for `stall_s` right after
+    each write (what a host stall or a higher-priority task does to a real driver)."""
+
+    def __init__(self, ser, stall_s: float):
+        object.__setattr__(self, "_ser", ser)
+        object.__setattr__(self, "_stall_s", stall_s)
+
+    def write(self, data):
+        n = self._ser.write(data)
+        time.sleep(self._stall_s)
+        return n
+
+    def __getattr__(self, name):
+        return getattr(self._ser, name)
+
+    def __setattr__(self, name, value):
+        setattr(self._ser, name, value)
+
+
+def test_an_answer_that_came_in_time_while_the_driver_was_descheduled_is_no_timeout(daq, dev):
+    """The answer lies in the OS's buffer when the driver runs again past its deadline: it is
+    taken (one non-blocking read), not counted as a timeout and retried."""
+    assert daq.request_timeout_s < 0.04
+    daq._ser = _DescheduledAfterWrite(daq._ser, 0.04)  # longer than the request timeout
+    for v in range(5):
+        r = daq.exchange((100 + v, 200 + v))
+        assert r.ao_applied == (100 + v, 200 + v)
+    assert daq.stats.timeouts == 0 and daq.stats.retries == 0
+    assert dev.stats.requests == dev.stats.answers
+
 # ---------------------------------------------------------------------------------------------
 # The Done-when properties
 

@@ -129,6 +129,27 @@ def test_bad_options_are_one_line_errors(tmp_path):
     assert res.returncode == 2
     assert res.stderr.strip().splitlines() == [
         "rig simdevice: error: --corrupt must be a probability in 0..1, got 1.5"]
+    res = subprocess.run([sys.executable, "-m", "rig.cli", "simdevice", "serial", "--priority",
+                          "100"], cwd=tmp_path, capture_output=True, text=True, timeout=30)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        "rig simdevice: error: --priority must be 0..99, got 100"]
+
+
+def test_serial_device_priority_reaches_its_threads(tmp_path):
+    """--priority N: the device's threads run SCHED_FIFO N (where the OS allows it; where it
+    refuses, the JSON line says so with fifo_priority null)."""
+    with simdevice(tmp_path, "serial", "--priority", "20") as (proc, info):
+        tids = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
+        fifo = [t for t in tids if os.sched_getscheduler(t) == os.SCHED_FIFO]
+        if info["fifo_priority"] is None:
+            assert fifo == []
+        else:
+            assert info["fifo_priority"] == 20
+            assert len(fifo) >= 2  # the serve and the watchdog-poll threads
+            assert all(os.sched_getparam(t).sched_priority == 20 for t in fifo)
+        rc, _ = stop(proc)
+    assert rc == 0
 
 
 def test_check_against_a_can_node_on_the_virtual_bus(capsys, tmp_path):

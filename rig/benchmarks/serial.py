@@ -33,7 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def realtime_run(rate_hz: float, seconds: float, *, watchdog_ms: int = 500,
                  link_dir: str | None = None) -> dict:
     """EXCHANGE at rate_hz, paced by the wall clock, for `seconds`, against `rig simdevice
-    serial` (free-running) in a subprocess. Returns the link's figures (tests use it too)."""
+    serial` (free-running) in a subprocess, SCHED_FIFO 50 when allowed (a real board has its
+    own CPU: on a shared 2-core host the device must not wait behind other work to answer).
+    Returns the link's figures (tests use it too)."""
     import contextlib
     import gc
     import json
@@ -53,7 +55,8 @@ def realtime_run(rate_hz: float, seconds: float, *, watchdog_ms: int = 500,
     with contextlib.ExitStack() as stack:
         links = link_dir or stack.enter_context(tempfile.TemporaryDirectory())
         proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "simdevice", "serial",
-                                 "--json", "--period", str(period), "--link-dir", links],
+                                 "--json", "--period", str(period), "--link-dir", links,
+                                 "--priority", "50"],
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
 
         def stop() -> None:
@@ -68,7 +71,8 @@ def realtime_run(rate_hz: float, seconds: float, *, watchdog_ms: int = 500,
         ready, _, _ = select.select([proc.stdout], [], [], 30.0)
         if not ready:
             raise RuntimeError("rig simdevice printed nothing within 30 s")
-        port = json.loads(proc.stdout.readline())["port"]
+        started = json.loads(proc.stdout.readline())
+        port = started["port"]
         gc.collect()  # before the watchdog is armed: a full collection can take a while
         gc.disable()
         stack.callback(gc.enable)
@@ -105,6 +109,7 @@ def realtime_run(rate_hz: float, seconds: float, *, watchdog_ms: int = 500,
         "device": {"status": report.status, "rx_crc_errors": report.rx_crc_errors,
                    "wdt_trips": report.wdt_trips},
         "load_average": os.getloadavg(),
+        "device_fifo_priority": started.get("fifo_priority"),
     }
 
 
@@ -118,7 +123,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
                 f"{lk['crc_errors']}, late answers {lk['seq_mismatches']}\n"
                 f"  round trip p50 {r['rtt_p50_ms']:.3f} ms  p99 {r['rtt_p99_ms']:.3f} ms  max "
                 f"{r['rtt_max_ms']:.3f} ms; device: bad frames {dv['rx_crc_errors']}, watchdog "
-                f"trips {dv['wdt_trips']}; load average {r['load_average'][0]:.2f}")
+                f"trips {dv['wdt_trips']}; load average {r['load_average'][0]:.2f}; device "
+                f"SCHED_FIFO {r['device_fifo_priority'] or 'refused'}")
         return r, text
     import tempfile
     import time

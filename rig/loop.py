@@ -249,10 +249,18 @@ class ControlLoop:
         wall_off = clock.wall_ns(0.0)  # wall_ns(t) = t * 1e9 + wall_off on both clocks
         exchange = daq.exchange
         check, limit = sup.check, sup.limit
-        push = sink.push
-        # rows are packed into `data` (struct.pack_into: 3x faster than array.extend, and no
-        # reallocation inside a period); self._n_rows counts them
-        pack_row = struct.Struct(f"={N_FIELDS}d").pack_into
+        # Each row is packed once (struct.pack: no reallocation inside a period) and the same
+        # bytes go into `data` (this run's columns) and, for a sink that takes packed rows in
+        # this layout (the recorder's ring: rig.record.Recorder.push_packed), to the sink;
+        # any other sink gets the row as a list. self._n_rows counts the rows.
+        row_struct = struct.Struct(f"={N_FIELDS}d")
+        sink_struct = getattr(sink, "row_struct", None)
+        packed = (sink_struct is not None and hasattr(sink, "push_packed")
+                  and sink_struct.size == row_struct.size
+                  and struct.pack(sink_struct.format, *range(N_FIELDS))
+                  == row_struct.pack(*range(N_FIELDS)))
+        push = sink.push_packed if packed else sink.push
+        pack = row_struct.pack
         buf = memoryview(data).cast("B")
         row_bytes = 8 * N_FIELDS
         n_rows = 0
@@ -322,9 +330,11 @@ class ControlLoop:
                 self._trip(v, t_s)
                 row = self._trip_row(raw, t_s, cycle0 + k, int(wake * 1e9) + wall_off, late,
                                      tx - tw, missed, expf)
-                pack_row(buf, n_rows * row_bytes, *row)
+                b = pack(*row)
+                o = n_rows * row_bytes
+                buf[o:o + row_bytes] = b
                 self._n_rows = n_rows + 1
-                push(row)
+                push(b if packed else row)
                 self._cycle = cycle0 + k + 1
                 return v, "trip", k + 1, missed_total
             a0, a1, a2, a3 = ai
@@ -352,8 +362,7 @@ class ControlLoop:
                 policy.start(reading)
                 step = policy.step  # start() may bind a faster step (MudePolicy does)
             cmd = step(t_s, reading)
-            volts = limit(list(cmd.pumps_v), t_s)
-            u0, u1 = volts
+            u0, u1 = limit(cmd.pumps_v, t_s)
             # as Calibration.pump_counts; limit() keeps volts >= 0, so int() rounds as floor
             c = int(u0 * DAC_MAX / fs0 + 0.5)
             ao[0] = c if c <= DAC_MAX else DAC_MAX
@@ -367,10 +376,12 @@ class ControlLoop:
                    u0, u1, applied_v[0], applied_v[1],
                    cmd.setpoint_cm, cmd.r_prime, cmd.dhat, cmd.u, status,
                    late * 1e6 if realtime else 0.0, (tc - tx) * 1e6, rtt * 1e6, missed]
-            pack_row(buf, n_rows * row_bytes, *row)
+            b = pack(*row)
+            o = n_rows * row_bytes
+            buf[o:o + row_bytes] = b
             n_rows += 1
             self._n_rows = n_rows
-            push(row)
+            push(b if packed else row)
             missed = 0
             k += 1
             self._cycle = cycle0 + k  # (kept current: an exception may end the run anywhere)

@@ -161,6 +161,8 @@ class Recorder:
         fl = fcntl.fcntl(self._fd, fcntl.F_GETFL)
         fcntl.fcntl(self._fd, fcntl.F_SETFL, fl | os.O_NONBLOCK)
         self.push = self._ring.push  # the hot path: no extra Python frame per call
+        self.push_packed = self._ring.push_packed
+        self.row_struct = self._ring.row_struct
         # never closed (an exception, a forgotten close): end of stdin makes the recorder
         # process finish the file on its own; the segment is released with this object
         weakref.finalize(self, _abandon, self._proc, self._ring)
@@ -228,6 +230,12 @@ class Recorder:
         if self._ring is not None:
             self._ring._dropped += 1
 
+    def push_packed(self, row: bytes) -> None:
+        """push() for a row already packed with `row_struct` (the control loop packs each row
+        once, for its own columns and for the ring). Replaced on the instance like push()."""
+        if self._ring is not None:
+            self._ring._dropped += 1
+
     def event(self, kind: str, message: str, t_s: float, **data: Any) -> None:
         """Record an event (plan step, fault, trip, operator action). Never blocks."""
         self._send({"op": "event", "kind": kind, "message": message, "t_s": float(t_s),
@@ -287,6 +295,7 @@ class Recorder:
         self._closed = True
         proc, ring = self._proc, self._ring
         self.__dict__.pop("push", None)  # further pushes count as dropped
+        self.__dict__.pop("push_packed", None)
         if proc is not None:
             fl = fcntl.fcntl(self._fd, fcntl.F_GETFL)
             try:

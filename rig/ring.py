@@ -1,8 +1,10 @@
 """A single-producer single-consumer ring of fixed-size float rows in shared memory.
 
 The control thread writes (SampleRing.push: one struct.pack_into into a preallocated slot,
-then the write counter); the recorder process reads (RingReader.take: a numpy copy of every
-row written since the last call, then the read counter). Nobody waits for anybody: when the
+then the write counter; SampleRing.push_packed: a row already packed, as the control loop
+packs it once for its own columns and the ring); the recorder process reads
+(RingReader.take: a numpy copy of every row written since the last call, then the read
+counter). Nobody waits for anybody: when the
 ring is full the producer drops the row and counts it.
 
 Layout: a 64-byte header of little-endian uint64 counters, then `capacity` slots of
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import struct
+import sys
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -60,8 +63,12 @@ class SampleRing:
             _U64.pack_into(self._buf, off, 0)
         _U64.pack_into(self._buf, _NF, n_fields)
         _U64.pack_into(self._buf, _CAP, capacity)
-        self._pack_row = struct.Struct("<" + "d" * n_fields).pack_into
+        self.row_struct = struct.Struct("<" + "d" * n_fields)  # a slot's layout
+        self._pack_row = self.row_struct.pack_into
         self._pack_u64 = _U64.pack_into
+        # the write counter as a native uint64 view (an item store costs half a pack_into);
+        # the header is little-endian, so only where native order is little-endian
+        self._wcount = self._buf[_W:_W + 8].cast("Q") if sys.byteorder == "little" else None
         self._mask = capacity - 1
         self._w = 0
         self._r_seen = 0  # last read count seen: look at shared memory only when it seems full
@@ -78,7 +85,30 @@ class SampleRing:
                 return False
         self._pack_row(self._buf, HEADER + (w & self._mask) * self._row_bytes, *row)
         self._w = w = w + 1
-        self._pack_u64(self._buf, _W, w)
+        wc = self._wcount
+        if wc is not None:
+            wc[0] = w
+        else:  # pragma: no cover - big-endian hosts
+            self._pack_u64(self._buf, _W, w)
+        return True
+
+    def push_packed(self, row: bytes) -> bool:
+        """push() for a row already packed with `row_struct` (exactly one slot's bytes)."""
+        w = self._w
+        if w - self._r_seen >= self.capacity:
+            self._r_seen = _U64.unpack_from(self._buf, _R)[0]
+            if w - self._r_seen >= self.capacity:
+                self._dropped += 1
+                self._pack_u64(self._buf, _DROPPED, self._dropped)
+                return False
+        o = HEADER + (w & self._mask) * self._row_bytes
+        self._buf[o:o + self._row_bytes] = row  # the slot first, then the counter
+        self._w = w = w + 1
+        wc = self._wcount
+        if wc is not None:
+            wc[0] = w
+        else:  # pragma: no cover - big-endian hosts
+            self._pack_u64(self._buf, _W, w)
         return True
 
     @property
@@ -96,6 +126,9 @@ class SampleRing:
         """Release and unlink the segment (the consumer keeps its own mapping until it closes)."""
         if self._shm is None:
             return
+        if self._wcount is not None:
+            self._wcount.release()
+            self._wcount = None
         self._buf.release()
         self._buf = None
         self._shm.close()

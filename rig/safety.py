@@ -221,8 +221,9 @@ class Supervisor:
                              {"failures": self._link_fail, "error": str(error)}, t_s)
         return None
 
-    def limit(self, volts: list[float], t_s: float) -> list[float]:
-        """Limit the command in place to [0, pump_max_v] and the slew rate; returns it."""
+    def limit(self, volts, t_s: float):
+        """The command (a sequence of volts, not changed) limited to [0, pump_max_v] and the
+        slew rate: `volts` itself when nothing limits it, else a new list."""
         if self._fast and not self._any_limiting:
             v0, v1 = volts
             l0, l1 = self._last_v
@@ -235,8 +236,9 @@ class Supervisor:
         self._any_limiting = any(self._limiting)
         return volts
 
-    def _limit_slow(self, volts: list[float], t_s: float) -> list[float]:
-        last = self._last_v
+    def _limit_slow(self, volts, t_s: float) -> list[float]:
+        volts = list(volts)
+        last = self._last_v = list(self._last_v)
         slew = self._slew
         for i in range(self.n_ao):
             v = volts[i]

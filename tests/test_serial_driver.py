@@ -478,10 +478,12 @@ def test_a_silent_port_at_the_path_costs_one_timeout_per_reconnect_attempt(board
         os.symlink(os.ttyname(slave), dev.port)
         try:
             time.sleep(0.06)  # the first back-off
-            t0 = time.monotonic()
-            with pytest.raises(LinkLost, match="reconnect attempt 1 failed"):
-                d.exchange((100, 200))
-            assert time.monotonic() - t0 < d.request_timeout_s + SCHED_ALLOWANCE_S
+            with fifo(40), no_gc_pauses():  # as the loop runs: a busy host adds nothing
+                t0 = time.monotonic()
+                with pytest.raises(LinkLost, match="reconnect attempt 1 failed"):
+                    d.exchange((100, 200))
+                took = time.monotonic() - t0
+            assert took < d.request_timeout_s + SCHED_ALLOWANCE_S
             assert "reconnect_failed" in [e.kind for e in d.poll_events()]
         finally:
             os.unlink(dev.port)

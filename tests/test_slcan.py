@@ -241,6 +241,11 @@ def test_rig_bench_can_runs_and_reports(capsys):
     assert set(out["codec"]["compiled_us"]) == {"encode_pump_cmd", "decode_status",
                                                 "decode_levels"}
     assert main(["bench", "can", "--transports", "usb"]) == 2
+    assert main(["bench", "can", "--rate", "100", "--seconds", "0.5", "--transports", "virtual",
+                 "--json"]) == 0
+    rt = json.loads(capsys.readouterr().out)["realtime"]["virtual"]
+    assert rt["exchanges"] == 50 and 0.45 < rt["elapsed_s"] < 0.8
+    assert rt["link"]["crc_errors"] == 0 and not rt["watchdog_tripped"]
 
 
 @pytest.mark.slow
@@ -282,3 +287,25 @@ def test_usb_adapter_unplugged_and_replugged(tmp_path):
                 assert node.state == codec.STATE_OPERATIONAL
             finally:
                 second.stop()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", ["virtual", "slcan"])
+def test_100hz_in_real_time(transport):
+    """Wall-clock 100 Hz for 30 s against a free-running node (over slcan: `rig simdevice can
+    --slcan` in its own process): no frame corrupted (no CRC error), nothing unpaired or
+    against the spec, every failed exchange a timed-out one, the device's clock followed the
+    wall clock and its watchdog never fired. Whether every answer came within its budget on a
+    shared host is a figure: `rig bench can --rate 100 --seconds 60` prints it."""
+    from rig.benchmarks.can import realtime_run
+
+    r = realtime_run(transport, 100.0, 30.0)
+    print(r)
+    lk = r["link"]
+    assert 29.9 < r["elapsed_s"] < 31.0  # paced by the wall clock, not lock-step
+    assert lk["crc_errors"] == 0 and lk["unpaired"] == 0 and lk["protocol_errors"] == 0, r
+    assert lk["bus_errors"] == 0 and lk["heartbeat_losses"] == 0, r
+    assert not r["watchdog_tripped"], r
+    assert r["failed"] <= lk["timeouts"]
+    # the STATUS frame's 10 ms ticks: the device clock spans the run
+    assert r["device_clock_s"] == pytest.approx(r["elapsed_s"] - 0.01, abs=0.1)

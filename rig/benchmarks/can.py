@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-HELP = "lock-step exchanges per second over the CAN backends (virtual bus, slcan on a pty)"
+HELP = ("lock-step exchanges per second over the CAN backends (virtual bus, slcan on a pty); "
+        "--rate HZ: a real-time run's link figures")
 DESCRIPTION = """Runs the whole CAN stack in lock-step (the simulated plant advances one period
 per PUMP_CMD, so nothing waits for the clock) for --seconds per transport and prints
 exchanges per second and the round-trip times:
@@ -13,7 +14,14 @@ exchanges per second and the round-trip times:
   slcan    CanDAQ -> python-can slcan -> pty -> sim.slcan_adapter -> virtual bus -> node
 
 and the per-frame cost of the wire codec: drivers.can_codec's layouts compiled from the DBC
-against cantools' own Message.encode / decode (the reason the codec compiles them)."""
+against cantools' own Message.encode / decode (the reason the codec compiles them).
+
+With --rate HZ each transport is instead paced by the wall clock (one PUMP_CMD per period for
+--seconds) against a free-running node, and the link's figures are printed: timeouts, CRC
+errors, unpaired frames, failed exchanges, round trips, watchdog. slcan: `rig simdevice can
+--slcan` in its own process, as a board and its USB adapter are; virtual: the node in this
+process (python-can's virtual bus does not cross processes). E.g. `rig bench can --rate 100
+--seconds 60`: the CAN figure for "100 Hz for 60 s without a CRC error or a timeout"."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,6 +34,68 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "and of dropped commands (e.g. 0.01) and report the counts")
     p.add_argument("--codec-n", type=int, default=20000,
                    help="frames per codec timing (default 20000, 0 to skip)")
+    p.add_argument("--rate", type=float, default=0.0, metavar="HZ",
+                   help="real-time run at this rate against a free-running node "
+                   "(default: lock-step)")
+
+
+def realtime_run(transport: str, rate_hz: float, seconds: float) -> dict:
+    """PUMP_CMD at rate_hz, paced by the wall clock, for `seconds`, against a free-running
+    TankDAQ-C: over slcan, `rig simdevice can --slcan` in a subprocess; over the virtual bus,
+    a node in this process. Returns the link's figures (tests use it too)."""
+    import contextlib
+    import time
+
+    from drivers.base import Status
+    from drivers.can import CanDAQ
+    from rig.benchmarks.realtime import (
+        device_priority,
+        host_realtime,
+        paced_exchanges,
+        start_simdevice,
+    )
+
+    period = 1.0 / rate_hz
+    with contextlib.ExitStack() as stack:
+        if transport == "slcan":
+            started = start_simdevice(stack, ["can", "--slcan", "--period", str(period)])
+            daq = CanDAQ(interface="slcan", channel=started["channel"], node=started["node"],
+                         period_s=period, bus_kwargs={"sleep_after_open": 0})
+            where = "rig simdevice can --slcan, own process"
+        else:
+            from sim.board import TankDAQBoard
+            from sim.can_node import CanNode
+            from sim.tanks import CoupledTanks
+
+            channel = f"bench-can-rt-{time.monotonic_ns()}"
+            with device_priority() as prio:  # the node's threads inherit it
+                node = CanNode(TankDAQBoard(CoupledTanks.at_steady_state((0.0, 1.75))),
+                               channel=channel).start()
+            stack.callback(node.stop)
+            started = {"fifo_priority": prio}
+            daq = CanDAQ(channel=channel, period_s=period)
+            where = "node in this process"
+        host_realtime(stack)
+        stack.enter_context(daq)
+        r = paced_exchanges(daq, rate_hz, seconds, (1000, 1900))
+        last = daq.exchange((0, 0))
+        r["link"] = daq.stats.as_dict()
+    r["transport"], r["device"] = transport, where
+    r["watchdog_tripped"] = bool(last.status & Status.WDT_TRIPPED)
+    r["status"] = last.status
+    r["device_fifo_priority"] = started.get("fifo_priority")
+    return r
+
+
+def _realtime_line(r: dict) -> str:
+    lk = r["link"]
+    return (f"  {r['transport']:8s} {r['rate_hz']:g} Hz for {r['elapsed_s']:.1f} s "
+            f"({r['device']}): {r['exchanges']} exchanges, {r['failed']} failed; timeouts "
+            f"{lk['timeouts']}, retries {lk['retries']}, crc errors {lk['crc_errors']}, unpaired "
+            f"{lk['unpaired']}, bus errors {lk['bus_errors']}; rtt p50 {r['rtt_p50_ms']:.3f} ms "
+            f"p99 {r['rtt_p99_ms']:.3f} ms max {r['rtt_max_ms']:.3f} ms; watchdog tripped "
+            f"{'yes' if r['watchdog_tripped'] else 'no'}; device SCHED_FIFO "
+            f"{r['device_fifo_priority'] or 'refused'}; load average {r['load_average'][0]:.2f}")
 
 
 def _codec_figures(n: int) -> dict:
@@ -138,6 +208,10 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
     if unknown:
         raise RigError(f"--transports: unknown {', '.join(sorted(unknown))}; "
                        "choose from virtual, slcan")
+    if args.rate > 0:
+        rt = {t: realtime_run(t, args.rate, args.seconds) for t in transports}
+        return ({"realtime": rt}, "CAN in real time, paced by the wall clock\n"
+                + "\n".join(_realtime_line(r) for r in rt.values()))
     result: dict = {"transports": {}}
     lines = [f"CAN lock-step exchanges ({args.seconds:g} s each, PUMP_CMD -> LEVELS + STATUS)"]
     for t in transports:

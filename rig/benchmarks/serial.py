@@ -33,84 +33,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def realtime_run(rate_hz: float, seconds: float, *, watchdog_ms: int = 500,
                  link_dir: str | None = None) -> dict:
     """EXCHANGE at rate_hz, paced by the wall clock, for `seconds`, against `rig simdevice
-    serial` (free-running) in a subprocess, SCHED_FIFO 50 when allowed (a real board has its
-    own CPU: on a shared 2-core host the device must not wait behind other work to answer).
-    Returns the link's figures (tests use it too)."""
+    serial` (free-running) in a subprocess (rig.benchmarks.realtime: both sides SCHED_FIFO
+    when allowed). Returns the link's figures (tests use it too)."""
     import contextlib
-    import gc
-    import json
-    import os
-    import select
-    import signal
-    import subprocess
-    import sys
     import tempfile
-    import time
 
-    from drivers.base import DAQError
     from drivers.serial import SerialDAQ
+    from rig.benchmarks.realtime import host_realtime, paced_exchanges, start_simdevice
 
-    period = 1.0 / rate_hz
-    n = int(round(seconds * rate_hz))
     with contextlib.ExitStack() as stack:
         links = link_dir or stack.enter_context(tempfile.TemporaryDirectory())
-        proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "simdevice", "serial",
-                                 "--json", "--period", str(period), "--link-dir", links,
-                                 "--priority", "50"],
-                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-
-        def stop() -> None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-
-        stack.callback(stop)
-        ready, _, _ = select.select([proc.stdout], [], [], 30.0)
-        if not ready:
-            raise RuntimeError("rig simdevice printed nothing within 30 s")
-        started = json.loads(proc.stdout.readline())
-        port = started["port"]
-        gc.collect()  # before the watchdog is armed: a full collection can take a while
-        gc.disable()
-        stack.callback(gc.enable)
-        daq = stack.enter_context(SerialDAQ(port=port, period_s=period,
+        started = start_simdevice(stack, ["serial", "--period", str(1.0 / rate_hz),
+                                          "--link-dir", links])
+        host_realtime(stack)
+        daq = stack.enter_context(SerialDAQ(port=started["port"], period_s=1.0 / rate_hz,
                                             watchdog_ms=watchdog_ms))
-        with contextlib.suppress(OSError, AttributeError):  # as the control loop does
-            old = os.sched_getscheduler(0), os.sched_getparam(0)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
-            stack.callback(os.sched_setscheduler, 0, *old)
-        rtts: list[float] = []
-        t_dev: list[float] = []
-        failures: list[str] = []
-        t_start = time.monotonic()
-        for i in range(n):
-            deadline = t_start + (i + 1) * period
-            try:
-                r = daq.exchange((1000, 1900))
-                rtts.append(r.rtt_s)
-                t_dev.append(r.t_device_s)
-            except DAQError as e:
-                failures.append(f"{i}: {e}")
-            time.sleep(max(0.0, deadline - time.monotonic()))
-        elapsed = time.monotonic() - t_start
+        r = paced_exchanges(daq, rate_hz, seconds, (1000, 1900))
         report = daq.read_status()
-        stats = daq.stats.as_dict()
-    rtts.sort()
-    return {
-        "rate_hz": rate_hz, "exchanges": n, "elapsed_s": elapsed, "failed": len(failures),
-        "failures": failures[:5], "link": stats,
-        "rtt_p50_ms": rtts[len(rtts) // 2] * 1e3 if rtts else None,
-        "rtt_p99_ms": rtts[int(len(rtts) * 0.99)] * 1e3 if rtts else None,
-        "rtt_max_ms": rtts[-1] * 1e3 if rtts else None,
-        "device_clock_s": (t_dev[-1] - t_dev[0]) if len(t_dev) > 1 else 0.0,
-        "device": {"status": report.status, "rx_crc_errors": report.rx_crc_errors,
-                   "wdt_trips": report.wdt_trips},
-        "load_average": os.getloadavg(),
-        "device_fifo_priority": started.get("fifo_priority"),
-    }
+        r["link"] = daq.stats.as_dict()
+    r["device"] = {"status": report.status, "rx_crc_errors": report.rx_crc_errors,
+                   "wdt_trips": report.wdt_trips}
+    r["device_fifo_priority"] = started.get("fifo_priority")
+    return r
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:

@@ -43,9 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--duration", type=float, metavar="S",
                    help="stop after this long (default: run until interrupted)")
     g.add_argument("--priority", type=int, default=0, metavar="N",
-                   help="serial: run the device's threads SCHED_FIFO N when allowed (a real "
-                   "board answers on its own CPU; this keeps the host's other work from "
-                   "delaying the simulated one's answers). Default 0: normal scheduling")
+                   help="run the device SCHED_FIFO N when allowed (a real board answers on its "
+                   "own CPU; this keeps the host's other work from delaying the simulated "
+                   "one's answers; the JSON line's fifo_priority says what was granted). "
+                   "Default 0: normal scheduling")
     g = p.add_argument_group("plant")
     g.add_argument("--start-at-op", action="store_true",
                    help="start with the tanks settled at the operating point (pump 2 at u0_v) "
@@ -147,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
         raise RigError(f"--period must be > 0, got {period}")
     if args.byte_errors:
         _probability("byte-errors", args.byte_errors)
+    if not 0 <= args.priority <= 99:
+        raise RigError(f"--priority must be 0..99, got {args.priority}")
     board = build_board(cfg, lockstep_period_s=period if args.lockstep else None,
                         start_at_op=args.start_at_op)
     _faults(args, board)
@@ -159,25 +162,25 @@ def run(args: argparse.Namespace) -> int:
     mode = "lock-step" if args.lockstep else "free-running"
     info: dict = {"kind": args.kind, "mode": mode, "period_s": period,
                   "device_id": board.identity.device_id}
-    if not 0 <= args.priority <= 99:
-        raise RigError(f"--priority must be 0..99, got {args.priority}")
-    if args.priority and args.kind != "serial":
-        raise RigError("--priority is for the serial device only")
+    if args.priority:
+        from rig.rt import RealtimeSettings
+
+        # the calling thread, before the device's threads start: they inherit it (not pinned:
+        # a loop on this host pins itself to a core)
+        granted = RealtimeSettings(priority=args.priority, cpu=-2).apply()
+        info["fifo_priority"] = granted["fifo_priority"]
     with ExitStack() as stack:
         if args.kind == "serial":
             from sim.serial_device import SerialDevice
 
             dev = SerialDevice(board, args.link_dir, name=args.name, seed=cfg.daq.sim.seed,
-                               byte_error_rate=args.byte_errors, priority=args.priority)
+                               byte_error_rate=args.byte_errors)
             try:
                 dev.start()
             except OSError as e:
                 raise RigError(f"cannot create a pseudo-terminal: {e}") from None
             stack.callback(dev.stop)
             info["port"] = dev.port
-            if args.priority:
-                time.sleep(0.05)  # the device's threads set their priority as they start
-                info["fifo_priority"] = None if dev.priority_error else args.priority
             info["connect"] = ["--backend", "serial", "--port", dev.port]
             stats = dev.stats
 

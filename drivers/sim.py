@@ -65,6 +65,8 @@ class SimDAQ(DAQ):
         # Lock-step: nothing else touches the board, so its lock-free fast path is exact (it
         # falls back to the locked exchange itself while a watchdog is set).
         self._fast = None if self.realtime else self.board.exchange_lockstep
+        if not self.realtime:
+            self.board.prepare_lockstep()  # its noise tables, now rather than in a period
         self._t_us_last = 0
         self._t_wraps = 0
         self._is_open = True
@@ -94,10 +96,15 @@ class SimDAQ(DAQ):
                 raise DeviceNack(4, "EXCHANGE")
             stats.frames_tx += 1
             stats.frames_rx += 1
-            # RawReading(t, ai, status, applied, 0.0) at less than half the cost of the frozen
+            # RawReading(t, ai, status, applied, 0.0) at a third of the cost of the frozen
             # dataclass __init__ (this is the virtual-time hot path); same object, same fields.
             r = _new(RawReading)
-            r.__dict__.update(t_device_s=t, ai=ai, status=status, ao_applied=applied, rtt_s=0.0)
+            d = r.__dict__
+            d["t_device_s"] = t
+            d["ai"] = ai
+            d["status"] = status
+            d["ao_applied"] = applied
+            d["rtt_s"] = 0.0
             return r
         if not self._is_open:
             raise DAQError("sim DAQ not open: call open() first")

@@ -56,9 +56,9 @@ backstop in between. A watchdog trip found at the start of a run (the host was i
 runs longer than the watchdog timeout) is cleared and recorded; ESTOP is never cleared here.
 
 Clocks: WallClock for hardware and free-running devices (real-time settings from rig.rt
-applied to the calling thread for the run and undone after, the cyclic garbage collector
-paused for the run); VirtualClock for the lock-step
-simulator, where the loop runs as fast as the CPU allows and produces the same records.
+applied to the calling thread for the run and undone after); VirtualClock for the lock-step
+simulator, where the loop runs as fast as the CPU allows and produces the same records. The
+cyclic garbage collector is paused for the run on both.
 """
 
 from __future__ import annotations
@@ -180,12 +180,13 @@ class ControlLoop:
         self._events = []
         self.supervisor.set_emit(self._event)
         restore = self._install_signals()
-        # The cyclic garbage collector is paused for a real-time run: the periods create no
-        # reference cycles (their garbage goes at once by reference counting), and a
-        # collection in the loop's thread took 0.5-3 ms here (several deadlines at 1 kHz).
+        # The cyclic garbage collector is paused for the run, on both clocks: the periods
+        # create no reference cycles (their garbage goes at once by reference counting), a
+        # collection in the loop's thread took 0.5-3 ms here (several deadlines at 1 kHz), and
+        # in virtual time the collections the periods' allocations set off cost ~5 % of a
+        # period (rig bench virtual).
         gc_was_enabled = gc.isenabled()
-        if self.clock.realtime:
-            gc.disable()
+        gc.disable()
         if self.realtime is not None:
             granted = self.realtime.apply()
             if granted.get("refused"):

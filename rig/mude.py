@@ -96,6 +96,9 @@ class IndependentMude:
         self._c1 = LagRatio(T_num=d.T, T_den=d.Tf, h=d.h, gain=1.0 / d.k)  # Gf Pn^-1
         self._gf = Lag1(d.Tf, d.h)  # Gf
         self._dl = DelayBuffer(self.line)  # e^{-tau s}
+        # the blocks' methods bound once (step() runs every period; reset() keeps the blocks)
+        self._c1_step, self._gf_advance, self._dl_step = (self._c1.step, self._gf.advance,
+                                                          self._dl.step)
         self.r_prime = self.dhat = self.u = self.u_sat = self.u_delayed = 0.0
 
     def reset(self, y: float = 0.0, u: float = 0.0) -> None:
@@ -110,15 +113,17 @@ class IndependentMude:
     def step(self, y: float, r_prime: float) -> float:
         # ZOH(Gf) is strictly proper: its output now needs Dl u_sat of the previous sample,
         # which is only known once the previous u was computed (hence advance(), not step()).
-        self.dhat = self._c1.step(y) - self._gf.advance(self.u_delayed)
-        u = r_prime - self.dhat
+        self.dhat = dhat = self._c1_step(y) - self._gf_advance(self.u_delayed)
+        u = r_prime - dhat
         self.r_prime = r_prime
         self.u = u
         if self.antiwindup:
-            self.u_sat = self.u_min if u < self.u_min else self.u_max if u > self.u_max else u
+            lo, hi = self.u_min, self.u_max
+            u_sat = lo if u < lo else hi if u > hi else u
         else:
-            self.u_sat = u
-        self.u_delayed = self._dl.step(self.u_sat)  # Dl u_sat at this sample
+            u_sat = u
+        self.u_sat = u_sat
+        self.u_delayed = self._dl_step(u_sat)  # Dl u_sat at this sample
         return u
 
     def applied(self, u_applied: float) -> None:
@@ -148,6 +153,9 @@ class FullMude:
         self._gm = Lag1(d.Tm, d.h)  # Gm
         self._dl_c = DelayBuffer(self.inner.line)  # e^{-tau s} on the set-point path
         self._Q = d.Q  # (a property of the design: computed once, not every period)
+        # bound once, as in IndependentMude
+        self._gm_pn_step, self._gm_step, self._dl_c_step, self._inner_step = (
+            self._gm_pn.step, self._gm.step, self._dl_c.step, self.inner.step)
 
     def reset(self, y: float = 0.0, u: float = 0.0, c: float | None = None) -> None:
         """Steady state at output y, input u and set-point c (default c = y)."""
@@ -159,8 +167,8 @@ class FullMude:
 
     def step(self, y: float, c: float) -> float:
         Q = self._Q
-        gc = self._gm_pn.step(c) + Q * self._gm.step(self._dl_c.step(c))
-        return self.inner.step(y, gc - Q * y)
+        gc = self._gm_pn_step(c) + Q * self._gm_step(self._dl_c_step(c))
+        return self._inner_step(y, gc - Q * y)
 
     def applied(self, u_applied: float) -> None:
         """See IndependentMude.applied (deviation units)."""
@@ -195,8 +203,12 @@ class MudeController:
         cls = IndependentMude if independent else FullMude
         self.core = cls(design, u_min=u_min - u0, u_max=u_max - u0, antiwindup=antiwindup)
         self.independent = independent
-        self._inner = self.core if independent else self.core.inner  # holds r', dhat, u
+        # the inner loop (IndependentMude): its r_prime, dhat and u after each step() are the
+        # internals a policy records (deviation units; `u_unlimited` adds u0)
+        self.inner = self.core if independent else self.core.inner
+        self._inner = self.inner
         self._ref0 = u0 if independent else y0  # the reference's operating-point value
+        self._core_step = self.core.step
 
     @property
     def design(self) -> MudeDesign:
@@ -211,8 +223,9 @@ class MudeController:
                             None if setpoint is None else setpoint - self.y0)
 
     def step(self, y: float, reference: float) -> float:
-        u = self.core.step(y - self.y0, reference - self._ref0) + self.u0
-        return self.u_min if u < self.u_min else self.u_max if u > self.u_max else u
+        u = self._core_step(y - self.y0, reference - self._ref0) + self.u0
+        lo, hi = self.u_min, self.u_max
+        return lo if u < lo else hi if u > hi else u
 
     def applied(self, u_applied: float) -> None:
         """The actuator's read-back for the last step() (absolute, V); see

@@ -106,6 +106,15 @@ class Profile:
         self._i = i
         return self.values[i]
 
+    def segment(self, t: float) -> tuple[float, float, float]:
+        """(value(t), lo, hi): the value holds for every t' with lo <= t' < hi (a caller that
+        steps through time asks again only when t leaves [lo, hi))."""
+        v = self.value(t)
+        i, times = self._i, self.times
+        lo = times[i] if i > 0 else -math.inf
+        hi = times[i + 1] if i + 1 < len(times) else math.inf
+        return v, lo, hi
+
     def change_points(self) -> tuple[float, ...]:
         return self.times
 
@@ -157,6 +166,8 @@ class MudePolicy:
         self._hold = [0.0] * n_ao
         self._first = True
         self._sent = 0.0
+        # the profiles' current segments: (value, lo, hi), asked again when t leaves [lo, hi)
+        self._sp = self._dv = (NAN, math.inf, -math.inf)
 
     @classmethod
     def from_design(cls, design, *, u0: float, y0: float, u_min: float, u_max: float,
@@ -172,6 +183,7 @@ class MudePolicy:
         self.controller.reset(reading.levels_cm[self.cv], reading.pumps_applied_v[self.mv],
                               self.setpoint.value(0.0))
         self._first = True
+        self._sp = self._dv = (NAN, math.inf, -math.inf)
 
     def step(self, t_s: float, reading: Reading) -> Command:
         ctrl = self.controller
@@ -179,10 +191,26 @@ class MudePolicy:
             self._first = False
         else:  # what the board applied of the previous step's command
             feed_back(ctrl, self._sent, reading.pumps_applied_v[self.mv])
-        c = self.setpoint.value(t_s)
+        c, lo, hi = self._sp
+        if not lo <= t_s < hi:
+            self._sp = c, lo, hi = self.setpoint.segment(t_s)
         u = self._sent = ctrl.step(reading.levels_cm[self.cv], c)
-        pumps = list(self._hold)
-        pumps[self.mv] = u
+        hold, mv = self._hold, self.mv
         if self.disturbance is not None:
-            pumps[self.dist] = self.disturbance.value(t_s)
-        return Command(tuple(pumps), c, ctrl.r_prime, ctrl.dhat, ctrl.u_unlimited)
+            d, lo, hi = self._dv
+            if not lo <= t_s < hi:
+                self._dv = d, lo, hi = self.disturbance.segment(t_s)
+            pumps = list(hold)
+            pumps[mv] = u
+            pumps[self.dist] = d
+            pumps = tuple(pumps)
+        elif mv == 1 and len(hold) == 2:  # the TankDAQ, pump 2
+            pumps = (hold[0], u)
+        elif mv == 0 and len(hold) == 2:
+            pumps = (u, hold[1])
+        else:
+            pumps = list(hold)
+            pumps[mv] = u
+            pumps = tuple(pumps)
+        inner = ctrl.inner  # its internals after the step (MudeController.r_prime etc.)
+        return Command(pumps, c, inner.r_prime, inner.dhat, inner.u + ctrl.u0)

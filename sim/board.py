@@ -16,6 +16,7 @@ gets its pumps zeroed in either mode; a front-end thread calls `poll()` to notic
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 import threading
@@ -23,6 +24,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
+
+_floor = math.floor
 
 WDT_TRIPPED = 0x01
 ESTOP = 0x02
@@ -47,6 +50,15 @@ class Plant(Protocol):
 
     def levels_cm(self) -> tuple[float, float, float, float]:
         """True levels of tanks 1..4, cm."""
+
+
+@functools.lru_cache(maxsize=4)
+def _noise_tables(seed: int) -> tuple[list[float], list[float]]:
+    """exchange_lockstep()'s two normal tables of coprime lengths for a board seed (drawn
+    once per seed and shared, read-only, by every board built with it)."""
+    r = random.Random(seed)  # not a board's _rng: reseed() must not matter
+    k = math.sqrt(0.5)  # the sum of one draw of each table is N(0, 1)
+    return [r.gauss(0.0, k) for _ in range(65536)], [r.gauss(0.0, k) for _ in range(65521)]
 
 
 @dataclass
@@ -117,6 +129,7 @@ class TankDAQBoard:
         self._noise_b: list[float] = []
         self._noise_i = 0
         self._noise_j = 0
+        self._fast_adc: tuple[float, ...] = ()
 
     # ------------------------------------------------------------------ requests (spec verbs)
     def hello(self) -> BoardIdentity:
@@ -163,30 +176,28 @@ class TankDAQBoard:
             except ValueError:
                 return None, (), 0, ()
             return t, tuple(ai), st, tuple(ap)
-        if len(ao) != 2:
+        try:
+            a0, a1 = ao
+        except (TypeError, ValueError):
             return None, (), 0, ()
-        a0 = int(ao[0])
-        a1 = int(ao[1])
+        if a0.__class__ is not int or a1.__class__ is not int:
+            a0 = int(a0)
+            a1 = int(a1)
         if not (0 <= a0 <= DAC_MAX and 0 <= a1 <= DAC_MAX):
             return None, (), 0, ()
         f = self.faults
         plant = self.plant
-        levels = plant.levels_cm()
-        up = f.float_switch or max(levels) >= FLOAT_SWITCH_CM
+        l0, l1, l2, l3 = plant.levels_cm()
+        fsw = FLOAT_SWITCH_CM
+        up = f.float_switch or l0 >= fsw or l1 >= fsw or l2 >= fsw or l3 >= fsw
         s = self.sensor
-        if f.stuck or f.open_wire:
+        if self._fast_sensor is not s:
+            self._set_fast_sensor(s)
+        faulty = f.stuck or f.open_wire
+        if faulty:
             ai = tuple(self._sample())
         else:
-            if self._fast_sensor is not s:
-                self._fast_sensor = s
-                self._fast_gain = tuple(v / TANK_HEIGHT_CM for v in s.span_counts)
-                if self._noise_a is None:
-                    r = random.Random(self._noise_seed)  # not _rng: reseed() must not matter
-                    k = math.sqrt(0.5)  # the sum of one draw of each table is N(0, 1)
-                    self._noise_a = [r.gauss(0.0, k) for _ in range(65536)]
-                    self._noise_b = [r.gauss(0.0, k) for _ in range(65521)]
-            z, g, n = s.zero_counts, self._fast_gain, s.noise_cm
-            l0, l1, l2, l3 = levels
+            z0, z1, z2, z3, g0, g1, g2, g3, n = self._fast_adc
             if n > 0.0:
                 i, j = self._noise_i, self._noise_j
                 if i > 65532:
@@ -198,37 +209,63 @@ class TankDAQBoard:
                 l1 += n * (na[i + 1] + nb[j + 1])
                 l2 += n * (na[i + 2] + nb[j + 2])
                 l3 += n * (na[i + 3] + nb[j + 3])
-                self._noise_i, self._noise_j = i + 4, j + 4
-            # int(c + 0.5) == floor(c + 0.5) wherever the clamp below does not apply
-            c0 = int(z[0] + l0 * g[0] + 0.5)
-            c1 = int(z[1] + l1 * g[1] + 0.5)
-            c2 = int(z[2] + l2 * g[2] + 0.5)
-            c3 = int(z[3] + l3 * g[3] + 0.5)
-            ai = (0 if c0 < 0 else ADC_MAX if c0 > ADC_MAX else c0,
-                  0 if c1 < 0 else ADC_MAX if c1 > ADC_MAX else c1,
-                  0 if c2 < 0 else ADC_MAX if c2 > ADC_MAX else c2,
-                  0 if c3 < 0 else ADC_MAX if c3 > ADC_MAX else c3)
+                self._noise_i = i + 4
+                self._noise_j = j + 4
+            floor = _floor  # as _sample() rounds (and half the cost of int())
+            c0 = floor(z0 + l0 * g0 + 0.5)
+            c1 = floor(z1 + l1 * g1 + 0.5)
+            c2 = floor(z2 + l2 * g2 + 0.5)
+            c3 = floor(z3 + l3 * g3 + 0.5)
+            top = ADC_MAX
+            ai = (0 if c0 < 0 else top if c0 > top else c0,
+                  0 if c1 < 0 else top if c1 > top else c1,
+                  0 if c2 < 0 else top if c2 > top else c2,
+                  0 if c3 < 0 else top if c3 > top else c3)
         self.ao = [a0, a1]
-        latched = self.latched
+        st = latched = self.latched
         locked = latched & (WDT_TRIPPED | ESTOP)
-        p0, p1 = (0, 0) if locked or up else (a0, a1)
-        st = latched
-        if up:
-            st |= HIGH_LEVEL
-        if (f.open_wire or f.stuck) and self._adc_fault():
+        if locked or up:
+            p0 = p1 = 0
+            if up:
+                st |= HIGH_LEVEL
+            if a0 or a1:
+                st |= OUTPUT_CLAMPED
+        else:
+            p0 = a0
+            p1 = a1
+        if faulty and self._adc_fault():
             st |= ADC_FAULT
-        if p0 != a0 or p1 != a1:
-            st |= OUTPUT_CLAMPED
         t = self._device_time_s
         self.exchanges += 1
         dt = self.lockstep_period_s
-        fs = s.pump_full_scale_v
-        plant.step(dt, (p0 * fs[0] / DAC_MAX, p1 * fs[1] / DAC_MAX))
+        fs0, fs1 = s.pump_full_scale_v
+        levels = plant.step(dt, (p0 * fs0 / DAC_MAX, p1 * fs1 / DAC_MAX))
+        if levels is None:  # (a Plant's step() need not return its levels)
+            levels = plant.levels_cm()
         self._device_time_s = t + dt
         # as _apply() after the step: a float switch that just came up zeroes the pumps at once
-        up = f.float_switch or max(plant.levels_cm()) >= FLOAT_SWITCH_CM
-        self.applied = [0, 0] if locked or up else [a0, a1]
+        # (four comparisons: a third of the cost of max())
+        l0, l1, l2, l3 = levels
+        if (locked or f.float_switch or l0 >= fsw or l1 >= fsw or l2 >= fsw
+                or l3 >= fsw):
+            self.applied = [0, 0]
+        else:
+            self.applied = [a0, a1]
         return t, ai, st, (p0, p1)
+
+    def _set_fast_sensor(self, s: SensorModel) -> None:
+        """exchange_lockstep()'s constants for sensor model s (and the noise tables, drawn
+        once from the constructor's seed)."""
+        self._fast_sensor = s
+        self._fast_gain = tuple(v / TANK_HEIGHT_CM for v in s.span_counts)
+        self._fast_adc = (*s.zero_counts[:4], *self._fast_gain[:4], s.noise_cm)
+        if self._noise_a is None:
+            self._noise_a, self._noise_b = _noise_tables(self._noise_seed)
+
+    def prepare_lockstep(self) -> None:
+        """Set up exchange_lockstep() now (its noise tables take ~50 ms to draw): the sim
+        backend's open() calls it, so the first period of a run is not 50 ms long."""
+        self._set_fast_sensor(self.sensor)
 
     @property
     def device_time_s(self) -> float:

@@ -173,6 +173,12 @@ class CoupledTanks:
         self._n0 = 0  # D = (n0 + frac) dt
         self._frac = 0.0
         self._need = 0
+        self._indexed = False  # _same > _need: the index path holds while dt stays fixed
+        # the step's constants in one tuple (one attribute load and an unpack per step)
+        self._const = (self._s1, self._d1, self._g1, self._s2, self._d2, self._g2, self._split,
+                       float(p.max_substep_s), lam, self._lin, self._k1, self._k3, self._k4,
+                       self._kc, self._c2, self._ia1, self._ia2, self._ia3, self._ia4,
+                       self._top2, self._z2)
         self._levels = (0.0, 0.0, 0.0, 0.0)
         self._held: dict[int, float] = {}
         self._update_levels()
@@ -181,35 +187,37 @@ class CoupledTanks:
     def levels_cm(self) -> tuple[float, float, float, float]:
         return self._levels
 
-    def step(self, dt: float, pumps_v: tuple[float, float] | list[float]) -> None:
+    def step(self, dt: float, pumps_v: tuple[float, float] | list[float]
+             ) -> tuple[float, float, float, float] | None:
+        """Advance by dt with these pump voltages held; returns the new levels_cm() (None
+        for dt <= 0: nothing changes)."""
         if dt <= 0.0:
-            return
+            return None
+        (s1, d1, g1, s2, d2, g2, split, max_sub, lam, lin, k1, k3, k4, kc, c2, ia1, ia2, ia3,
+         ia4, top2, z2) = self._const
         # Pump flows (dead band, saturation).
-        v1 = pumps_v[0]
-        v2 = pumps_v[1]
-        x = (v1 if v1 < self._s1 else self._s1) - self._d1
-        q1 = self._g1 * x if x > 0.0 else 0.0
-        x = (v2 if v2 < self._s2 else self._s2) - self._d2
-        q2 = self._g2 * x if x > 0.0 else 0.0
+        v1, v2 = pumps_v
+        x = (v1 if v1 < s1 else s1) - d1
+        q1 = g1 * x if x > 0.0 else 0.0
+        x = (v2 if v2 < s2 else s2) - d2
+        q2 = g2 * x if x > 0.0 else 0.0
         # Delay line: record this step's pump-2 flow, read the average delayed flow over
         # [t - D, t - D + dt].
         t = self.t
-        rt = self._rt
         ru = self._ru
         mask = self._mask
         w = self._w
-        rt[w] = t
+        self._rt[w] = t
         ru[w] = q2
         w = (w + 1) & mask
         self._w = w
         if w == self._r:  # ring full: drop the oldest segment (long past the delay)
             self._r = (w + 1) & mask
-        if dt == self._dt_fixed:
-            same = self._same + 1
-            self._same = same
-        else:
-            same = self._set_fixed_dt(dt)
-        if same > self._need:  # the last n0 + 2 segments are all dt long: index arithmetic
+        if dt != self._dt_fixed:
+            self._set_fixed_dt(dt)
+            qd = self._delayed_walk(t, dt, w)
+        elif self._indexed or self._count_same():
+            # the last n0 + 2 segments are all dt long: index arithmetic
             n0 = self._n0
             f = self._frac
             qd = ru[(w - 1 - n0) & mask]
@@ -217,19 +225,16 @@ class CoupledTanks:
                 qd += f * (ru[(w - 2 - n0) & mask] - qd)
         else:
             qd = self._delayed_walk(t, dt, w)
-        qin2 = qd + self._split * q1
-        qin1 = q1 - self._split * q1
+        qin2 = qd + split * q1
+        qin1 = q1 - split * q1
         # Tanks: explicit Euler, substepped only when dt is larger than a stable step.
         n = 1
         h = dt
-        if dt > self.params.max_substep_s:
-            n = int(math.ceil(dt / self.params.max_substep_s))
+        if dt > max_sub:
+            n = int(math.ceil(dt / max_sub))
             h = dt / n
         h1, head2, h3, h4 = self._h1, self._head2, self._h3, self._h4
-        lam, lin = self._lam, self._lin
-        k1, k3, k4, kc, c2 = self._k1, self._k3, self._k4, self._kc, self._c2
         top = TANK_HEIGHT_CM
-        top2 = self._top2
         sqrt = _sqrt
         for _ in range(n):
             o1 = 0.0 if h1 <= 0.0 else k1 * (h1 * lin if h1 < lam else sqrt(h1))
@@ -241,10 +246,10 @@ class CoupledTanks:
                 c = kc * (d * lin if d < lam else sqrt(d))
             else:
                 c = -kc * (-d * lin if -d < lam else sqrt(-d))
-            h1 += h * (qin1 - o1) * self._ia1
-            head2 += h * (qin2 - o2) * self._ia2
-            h3 += h * (o1 + c - o3) * self._ia3
-            h4 += h * (o2 - c - o4) * self._ia4
+            h1 += h * (qin1 - o1) * ia1
+            head2 += h * (qin2 - o2) * ia2
+            h3 += h * (o1 + c - o3) * ia3
+            h4 += h * (o2 - c - o4) * ia4
             # Never below empty; above the rim the water spills over.
             if h1 < 0.0:
                 h1 = 0.0
@@ -265,18 +270,28 @@ class CoupledTanks:
         if self._held:  # a simulated hand holds these levels (commissioning, tests)
             held = self._held
             h1 = held.get(0, h1)
-            head2 = held[1] + self._z2 if 1 in held else head2
+            head2 = held[1] + z2 if 1 in held else head2
             h3 = held.get(2, h3)
             h4 = held.get(3, h4)
         self._h1, self._head2, self._h3, self._h4 = h1, head2, h3, h4
         self.t = t + dt
-        l2 = head2 - self._z2
-        self._levels = (h1, l2 if l2 > 0.0 else 0.0, h3, h4)
+        l2 = head2 - z2
+        self._levels = levels = (h1, l2 if l2 > 0.0 else 0.0, h3, h4)
+        return levels
 
     # ------------------------------------------------------------------ delay line
+    def _count_same(self) -> bool:
+        """One more step of the fixed dt; True once the index path holds (and from then on,
+        until dt changes, without counting)."""
+        self._same += 1
+        if self._same > self._need:
+            self._indexed = True
+        return self._indexed
+
     def _set_fixed_dt(self, dt: float) -> int:
         self._dt_fixed = dt
         self._same = 0
+        self._indexed = False
         steps = self._delay / dt
         n0 = int(math.floor(steps + 1e-9))
         frac = steps - n0

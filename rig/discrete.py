@@ -178,11 +178,14 @@ class DelayBuffer:
         self.i = 0
 
     def step(self, x: float) -> float:
-        n = self.n
         i = self.i
-        self.buf[i] = x
-        out = self.w0 * self.buf[(i - self.d) % n] + self.w1 * self.buf[(i - self.d - 1) % n]
-        self.i = (i + 1) % n
+        buf = self.buf
+        buf[i] = x
+        # 0 <= d <= n - 2: i - d - 1 >= 1 - n, and a negative index is the same slot mod n
+        j = i - self.d
+        out = self.w0 * buf[j] + self.w1 * buf[j - 1]
+        i += 1
+        self.i = i if i < self.n else 0
         return out
 
     def replace_last(self, x: float) -> float:

@@ -266,6 +266,9 @@ class ControlLoop:
         row_bytes = 8 * N_FIELDS
         n_rows = 0
         new = object.__new__
+        reading_has_dict = _READING_HAS_DICT
+        floor = math.floor  # = int() for the non-negative values it rounds here
+        dac_max = DAC_MAX
         perf = time.perf_counter
         realtime = clock.realtime
         fs0, fs1 = (float(v) for v in cal.pump_full_scale_v[:2])
@@ -343,14 +346,16 @@ class ControlLoop:
             try:
                 if (a0 | a1 | a2 | a3 | p0 | p1) < 0:  # a negative index would wrap
                     raise IndexError
-                levels = (lt0[a0], lt1[a1], lt2[a2], lt3[a3])
-                applied_v = (vt0[p0], vt1[p1])
+                l0, l1, l2, l3 = lt0[a0], lt1[a1], lt2[a2], lt3[a3]
+                v0, v1 = vt0[p0], vt1[p1]
             except (IndexError, TypeError):  # counts outside 12 bits (or not ints): compute
-                levels = levels_cm(ai)
-                applied_v = pump_volts((p0, p1))
+                l0, l1, l2, l3 = levels_cm(ai)[:4]
+                v0, v1 = pump_volts((p0, p1))[:2]
+            levels = (l0, l1, l2, l3)
+            applied_v = (v0, v1)
             # Reading(raw, levels, applied_v) without the frozen dataclass's __init__ (three
             # object.__setattr__ calls): same object, a third of the cost
-            if _READING_HAS_DICT:
+            if reading_has_dict:
                 reading = new(Reading)
                 rd = reading.__dict__
                 rd["raw"] = raw
@@ -364,17 +369,16 @@ class ControlLoop:
                 step = policy.step  # start() may bind a faster step (MudePolicy does)
             cmd = step(t_s, reading)
             u0, u1 = limit(cmd.pumps_v, t_s)
-            # as Calibration.pump_counts; limit() keeps volts >= 0, so int() rounds as floor
-            c = int(u0 * DAC_MAX / fs0 + 0.5)
-            ao[0] = c if c <= DAC_MAX else DAC_MAX
-            c = int(u1 * DAC_MAX / fs1 + 0.5)
-            ao[1] = c if c <= DAC_MAX else DAC_MAX
+            # as Calibration.pump_counts (limit() keeps volts >= 0; floor() costs half int())
+            c = floor(u0 * dac_max / fs0 + 0.5)
+            ao[0] = c if c <= dac_max else dac_max
+            c = floor(u1 * dac_max / fs1 + 0.5)
+            ao[1] = c if c <= dac_max else dac_max
             tc = perf()
             rtt = tx - tw
             # one row, in rig.sample.SAMPLE_FIELDS order (checked at import, _ROW_ORDER)
-            row = [t_s, cycle0 + k, int(wake * 1e9) + wall_off, expf,
-                   levels[0], levels[1], levels[2], levels[3], a0, a1, a2, a3,
-                   u0, u1, applied_v[0], applied_v[1],
+            row = [t_s, cycle0 + k, floor(wake * 1e9) + wall_off, expf,
+                   l0, l1, l2, l3, a0, a1, a2, a3, u0, u1, v0, v1,
                    cmd.setpoint_cm, cmd.r_prime, cmd.dhat, cmd.u, status,
                    late * 1e6 if realtime else 0.0, (tc - tx) * 1e6, rtt * 1e6, missed]
             b = pack(*row)

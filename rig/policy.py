@@ -189,8 +189,10 @@ class MudePolicy:
         ctrl = self.controller
         if self._first:
             self._first = False
-        else:  # what the board applied of the previous step's command
-            feed_back(ctrl, self._sent, reading.pumps_applied_v[self.mv])
+        else:  # what the board applied of the previous step's command (as feed_back())
+            sent, applied = self._sent, reading.pumps_applied_v[self.mv]
+            if applied - sent > DAC_ROUNDING_V or sent - applied > DAC_ROUNDING_V:
+                ctrl.applied(applied)
         c, lo, hi = self._sp
         if not lo <= t_s < hi:
             self._sp = c, lo, hi = self.setpoint.segment(t_s)

@@ -95,6 +95,9 @@ class Supervisor:
                             for i in range(n_ai))
         self._step_ok = tuple(math.floor((self._max_rate * self.h + self._margin)
                                          / self._cm_per_count[i]) for i in range(n_ai))
+        # the fast path's 16 bounds in one tuple (one load and one unpack per period)
+        self._bounds = ((*self._lo_ok, *self._hi_ok, *(-t for t in self._step_ok),
+                         *self._step_ok) if self._fast else ())
         self._emit = emit or (lambda kind, message, t_s, **data: None)
         self.reset()
 
@@ -133,13 +136,12 @@ class Supervisor:
                 and cycle == self._prev_cycle + 1):
             a0, a1, a2, a3 = ai
             p0, p1, p2, p3 = prev
-            lo0, lo1, lo2, lo3 = self._lo_ok
-            hi0, hi1, hi2, hi3 = self._hi_ok
-            t0, t1, t2, t3 = self._step_ok
+            (lo0, lo1, lo2, lo3, hi0, hi1, hi2, hi3, m0, m1, m2, m3, t0, t1, t2,
+             t3) = self._bounds
             if (lo0 <= a0 <= hi0 and lo1 <= a1 <= hi1 and lo2 <= a2 <= hi2 and lo3 <= a3 <= hi3
-                    and -t0 <= a0 - p0 <= t0 and -t1 <= a1 - p1 <= t1 and -t2 <= a2 - p2 <= t2
-                    and -t3 <= a3 - p3 <= t3 and (not self._stuck_periods
-                                                  or self._not_stuck(cycle, ai, prev))):
+                    and m0 <= a0 - p0 <= t0 and m1 <= a1 - p1 <= t1 and m2 <= a2 - p2 <= t2
+                    and m3 <= a3 - p3 <= t3 and (not self._stuck_periods
+                                                 or self._not_stuck(cycle, ai, prev))):
                 self._link_fail = 0
                 self._prev_ai = ai
                 self._prev_cycle = cycle

@@ -236,7 +236,7 @@ class CoupledTanks:
         h1, head2, h3, h4 = self._h1, self._head2, self._h3, self._h4
         top = TANK_HEIGHT_CM
         sqrt = _sqrt
-        for _ in range(n):
+        while True:  # n times (no range object: n is almost always 1)
             o1 = 0.0 if h1 <= 0.0 else k1 * (h1 * lin if h1 < lam else sqrt(h1))
             o2 = c2 * head2 * sqrt(head2) if head2 > 0.0 else 0.0
             o3 = 0.0 if h3 <= 0.0 else k3 * (h3 * lin if h3 < lam else sqrt(h3))
@@ -267,6 +267,9 @@ class CoupledTanks:
                 h4 = 0.0
             elif h4 > top:
                 h4 = top
+            n -= 1
+            if not n:
+                break
         if self._held:  # a simulated hand holds these levels (commissioning, tests)
             held = self._held
             h1 = held.get(0, h1)

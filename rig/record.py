@@ -144,6 +144,11 @@ class Recorder:
             },
             "attachments": attachments,
         }
+        # the recorder process (and the live viewer it may spawn) stays off the loop's core
+        from rig.rt import helper_cpus
+
+        cpus = helper_cpus(cfg.loop.cpu)
+        spec["cpus"] = sorted(cpus) if cpus else None
         self._ring = SampleRing(N_FIELDS, ring_rows)
         spec["shm"] = self._ring.name
         try:

@@ -2,7 +2,9 @@
 
 Started by rig.record.Recorder as `python -m rig.record_worker`; never imported by the
 control process. All the bulk work (protobuf encoding, MCAP chunking and zstd, the Rerun
-stream) happens here, on the other core, so it cannot take the control thread's GIL.
+stream) happens here, so it cannot take the control thread's GIL; the process pins itself to every
+core but the control loop's (spec "cpus"), so that its system calls (writes, fsync, the Rerun
+SDK's threads) never sit on the loop's core either.
 
 Protocol on stdin: one JSON line with the spec, then JSON lines {"op": "event"|"ift"|"close",
 ...}. End of stdin (the parent died or closed the pipe) ends the recording cleanly: the ring
@@ -244,6 +246,10 @@ def main() -> int:
             return 1
         line += chunk
     spec: dict[str, Any] = json.loads(line)
+    if spec.get("cpus"):  # off the control loop's core, before any thread starts
+        from rig.rt import confine_to
+
+        confine_to(spec["cpus"])
     try:
         run(spec, fd)
     except Exception as e:

@@ -40,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spin-us", type=float, default=None,
                    help="sleep until this long before the deadline, then spin "
                    "(default: loop.spin_us)")
+    p.add_argument("--cpu-latency-us", type=int, default=-1,
+                   help="hold this PM QoS CPU wake-up latency during the runs (idle cores "
+                   "poll; default -1: do not ask; measured here it costs more than it gains)")
     p.add_argument("--no-record", action="store_true", help="no MCAP recording (MemorySink)")
     p.add_argument("--no-live", action="store_true", help="record, but no live Rerun stream")
     p.add_argument("--live-url", default="",
@@ -49,20 +52,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_options(p)
 
 
-def start_rerun_server(stack: contextlib.ExitStack) -> str:
-    """A headless Rerun gRPC server (no viewer window) to receive the live stream."""
+def start_rerun_server(stack: contextlib.ExitStack, cpus: set[int] | None = None) -> str:
+    """A headless Rerun gRPC server (no viewer window) to receive the live stream, pinned to
+    `cpus` (the cores that are not the loop's) when given."""
     import socket
     import subprocess
     import sys
+
+    from rig.rt import confine_to
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     # `python -m rerun` runs the real server as a child process: give both their own process
     # group and stop the group, or the server outlives the benchmark
+    # pinned in the child before exec: the wrapper, the binary and all their threads inherit
+    # it (this process has no other thread yet, so a preexec_fn is safe here)
     proc = subprocess.Popen([sys.executable, "-m", "rerun", "--serve-grpc", "--port", str(port)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+                            start_new_session=True,
+                            preexec_fn=(lambda: confine_to(cpus)) if cpus else None)
 
     def stop() -> None:
         import os
@@ -171,7 +180,7 @@ def naive_loop(daq, cal, policy, sink, h: float, duration_s: float) -> dict:
             "duration_s": float(elapsed)}
 
 
-def bare_loop(h: float, duration_s: float, spin_s: float, cfg) -> dict:
+def bare_loop(h: float, duration_s: float, spin_s: float, cfg, cpu_latency_us: int = -1) -> dict:
     """The same deadlines and real-time settings with no work at all: what the host alone does
     to the wake-ups (its stalls), measured in the same run as the loop."""
     import numpy as np
@@ -182,7 +191,8 @@ def bare_loop(h: float, duration_s: float, spin_s: float, cfg) -> dict:
     clock = WallClock(spin_s=spin_s)
     n = max(2, int(round(duration_s / h)))
     lat = np.empty(n)
-    rt = RealtimeSettings(priority=cfg.loop.priority, cpu=cfg.loop.cpu)
+    rt = RealtimeSettings(priority=cfg.loop.priority, cpu=cfg.loop.cpu,
+                          cpu_latency_us=cpu_latency_us)
     rt.apply()
     try:
         wait_until = clock.wait_until
@@ -214,6 +224,7 @@ def run(args: argparse.Namespace):
     from rig.clock import WallClock
     from rig.commands.common import resolve_config
     from rig.loop import ControlLoop
+    from rig.rt import RealtimeSettings, helper_cpus
 
     if not args.rate > 0:
         raise ValueError("--rate must be > 0")
@@ -228,12 +239,14 @@ def run(args: argparse.Namespace):
     with contextlib.ExitStack() as stack:
         live_url = ""
         if not args.no_record and not args.no_live:
-            live_url = args.live_url or start_rerun_server(stack)
+            live_url = args.live_url or start_rerun_server(stack, helper_cpus(cfg.loop.cpu))
         daq, sink = open_bench_rig(stack, args, cfg, "bench_loop", realtime=True,
                                    live_url=live_url)
         if not args.no_record:
             time.sleep(1.0)  # let the recorder process (and its live sink) start up first
-        loop = ControlLoop(daq, cal, cfg, clock=WallClock(spin_s=spin_us * 1e-6), sink=sink)
+        loop = ControlLoop(daq, cal, cfg, clock=WallClock(spin_s=spin_us * 1e-6), sink=sink,
+                           realtime=RealtimeSettings(priority=cfg.loop.priority, cpu=cfg.loop.cpu,
+                                                     cpu_latency_us=args.cpu_latency_us))
         # the free-running plant integrates all the time since its last exchange in the next
         # one: catch it up now, not in the first period (a real rig has no such cost)
         daq.exchange((0, 0))
@@ -258,7 +271,7 @@ def run(args: argparse.Namespace):
             "spin_us": spin_us, "duration_s": args.duration,
         }
         naive = naive_loop(daq, cal, bench_policy(cfg, h), sink, h, naive_s)
-        bare = bare_loop(h, naive_s, spin_us * 1e-6, cfg)
+        bare = bare_loop(h, naive_s, spin_us * 1e-6, cfg, cpu_latency_us=args.cpu_latency_us)
         rec = {}
         if not args.no_record:
             rec = sink.close()

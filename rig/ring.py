@@ -7,11 +7,17 @@ packs it once for its own columns and the ring); the recorder process reads
 counter). Nobody waits for anybody: when the
 ring is full the producer drops the row and counts it.
 
-Layout: a 64-byte header of little-endian uint64 counters, then `capacity` slots of
-`n_fields` doubles.
+Layout: a 128-byte header of little-endian uint64 counters, then `capacity` slots of
+`n_fields` doubles, each slot padded to whole 64-byte cache lines.
 
-    [0]  write count   (producer only)      [16] dropped rows (producer only)
-    [8]  read count    (consumer only)      [24] n_fields, [32] capacity
+    [0]  write count   (producer only)      [8]  dropped rows (producer only)
+    [16] n_fields      [24] capacity        [32] slot size, bytes
+    [64] read count    (consumer only)
+
+Why the padding and the read count on a line of its own: the consumer reads the rows just
+written while the producer writes the next ones; with rows sharing cache lines (or the two
+counters sharing one) every push had to take a line back from the other core first (a
+measured 0.5-1 us per period of the virtual-time loop, rig bench virtual).
 
 Ordering: the producer writes the slot before the counter and the consumer reads the counter
 before the slot. That is enough on x86 (stores are not reordered with stores); CPython gives
@@ -27,9 +33,10 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
-HEADER = 64
+HEADER = 128
+LINE = 64  # cache line, bytes
 _U64 = struct.Struct("<Q")
-_W, _R, _DROPPED, _NF, _CAP = 0, 8, 16, 24, 32
+_W, _DROPPED, _NF, _CAP, _SLOT, _R = 0, 8, 16, 24, 32, 64
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
@@ -55,14 +62,16 @@ class SampleRing:
         self.n_fields = n_fields
         self.capacity = capacity
         self._row_bytes = 8 * n_fields
+        self.slot_bytes = -(-self._row_bytes // LINE) * LINE
         self._shm = shared_memory.SharedMemory(create=True,
-                                               size=HEADER + capacity * self._row_bytes)
+                                               size=HEADER + capacity * self.slot_bytes)
         self.name = self._shm.name
         self._buf = self._shm.buf
         for off in (_W, _R, _DROPPED):
             _U64.pack_into(self._buf, off, 0)
         _U64.pack_into(self._buf, _NF, n_fields)
         _U64.pack_into(self._buf, _CAP, capacity)
+        _U64.pack_into(self._buf, _SLOT, self.slot_bytes)
         self.row_struct = struct.Struct("<" + "d" * n_fields)  # a slot's layout
         self._pack_row = self.row_struct.pack_into
         self._pack_u64 = _U64.pack_into
@@ -83,7 +92,7 @@ class SampleRing:
                 self._dropped += 1
                 self._pack_u64(self._buf, _DROPPED, self._dropped)
                 return False
-        self._pack_row(self._buf, HEADER + (w & self._mask) * self._row_bytes, *row)
+        self._pack_row(self._buf, HEADER + (w & self._mask) * self.slot_bytes, *row)
         self._w = w = w + 1
         wc = self._wcount
         if wc is not None:
@@ -101,7 +110,7 @@ class SampleRing:
                 self._dropped += 1
                 self._pack_u64(self._buf, _DROPPED, self._dropped)
                 return False
-        o = HEADER + (w & self._mask) * self._row_bytes
+        o = HEADER + (w & self._mask) * self.slot_bytes
         self._buf[o:o + self._row_bytes] = row  # the slot first, then the counter
         self._w = w = w + 1
         wc = self._wcount
@@ -145,8 +154,9 @@ class RingReader:
         buf = self._shm.buf
         self.n_fields = _U64.unpack_from(buf, _NF)[0]
         self.capacity = _U64.unpack_from(buf, _CAP)[0]
+        slot = _U64.unpack_from(buf, _SLOT)[0]
         self._rows = np.ndarray((self.capacity, self.n_fields), dtype="<f8", buffer=buf,
-                                offset=HEADER)
+                                offset=HEADER, strides=(slot, 8))
         self._r = _U64.unpack_from(buf, _R)[0]
 
     def write_count(self) -> int:

@@ -45,6 +45,8 @@ from drivers.base import Status
 from drivers.calibration import Calibration
 
 ALWAYS_TRIP = ("device", "link_loss")
+_COUNTS = 4096  # the fast path's tables cover 12-bit counts
+_NOT_12BIT = ~(_COUNTS - 1)  # c & _NOT_12BIT == 0 exactly for the ints 0..4095
 OVERRUN_WINDOW = 100  # periods
 LIMIT_EVENT_EVERY_S = 1.0  # at most one limiting event per pump and rule in this time
 
@@ -95,9 +97,17 @@ class Supervisor:
                             for i in range(n_ai))
         self._step_ok = tuple(math.floor((self._max_rate * self.h + self._margin)
                                          / self._cm_per_count[i]) for i in range(n_ai))
-        # the fast path's 16 bounds in one tuple (one load and one unpack per period)
-        self._bounds = ((*self._lo_ok, *self._hi_ok, *(-t for t in self._step_ok),
-                         *self._step_ok) if self._fast else ())
+        # The same integer bands as lookup tables over the 12-bit range (a list index costs
+        # less than a chained comparison): band[i][c] = lo_ok[i] <= c <= hi_ok[i], and
+        # step[i][d] = -step_ok[i] <= d <= step_ok[i] for d = c - prev in -4095..4095 (a
+        # negative d indexes from the end). Only for counts known to be in 0..4095.
+        self._tables = ()
+        if self._fast:
+            band = tuple([lo <= c <= hi for c in range(_COUNTS)]
+                         for lo, hi in zip(self._lo_ok, self._hi_ok, strict=True))
+            step = tuple([-t <= (d if d < _COUNTS else d - 2 * _COUNTS) <= t
+                          for d in range(2 * _COUNTS)] for t in self._step_ok)
+            self._tables = (*band, *step)
         self._emit = emit or (lambda kind, message, t_s, **data: None)
         self.reset()
 
@@ -105,6 +115,7 @@ class Supervisor:
     def reset(self, pumps_v: tuple[float, ...] | None = None) -> None:
         """Start of a run: forget history; `pumps_v` is what the pumps are at now (slew)."""
         self._prev_ai: list[int] | None = None
+        self._prev_12 = None
         self._prev_cycle = 0
         self._same_since = [0] * self.n_ai
         self._misses: deque[tuple[int, int]] = deque()
@@ -131,19 +142,21 @@ class Supervisor:
         Fast path (every period of a healthy run): no status bit, no skipped period, every
         channel inside its combined range/level band and within its per-period step.
         Anything else goes through the full rule-by-rule check below."""
-        prev = self._prev_ai
-        if (self._fast and not status & 0x0F and not missed and prev is not None
+        prev = self._prev_12  # the previous counts, when all in 0..4095
+        if (not status & 0x0F and not missed and prev is not None
                 and cycle == self._prev_cycle + 1):
             a0, a1, a2, a3 = ai
             p0, p1, p2, p3 = prev
-            (lo0, lo1, lo2, lo3, hi0, hi1, hi2, hi3, m0, m1, m2, m3, t0, t1, t2,
-             t3) = self._bounds
-            if (lo0 <= a0 <= hi0 and lo1 <= a1 <= hi1 and lo2 <= a2 <= hi2 and lo3 <= a3 <= hi3
-                    and m0 <= a0 - p0 <= t0 and m1 <= a1 - p1 <= t1 and m2 <= a2 - p2 <= t2
-                    and m3 <= a3 - p3 <= t3 and (not self._stuck_periods
-                                                 or self._not_stuck(cycle, ai, prev))):
+            b0, b1, b2, b3, s0, s1, s2, s3 = self._tables
+            try:
+                ok = (not (a0 | a1 | a2 | a3) & _NOT_12BIT and b0[a0] and b1[a1] and b2[a2]
+                      and b3[a3] and s0[a0 - p0] and s1[a1 - p1] and s2[a2 - p2]
+                      and s3[a3 - p3])
+            except TypeError:  # not integer counts: the rule-by-rule check below decides
+                ok = False
+            if ok and (not self._stuck_periods or self._not_stuck(cycle, ai, prev)):
                 self._link_fail = 0
-                self._prev_ai = ai
+                self._prev_ai = self._prev_12 = ai
                 self._prev_cycle = cycle
                 return None
         return self._check_slow(t_s, cycle, ai, status, missed)
@@ -209,6 +222,9 @@ class Supervisor:
                 if self._act(v, t_s):
                     return v
         self._prev_ai = ai
+        # the fast path may compare with these counts (4 ints in 0..4095 only)
+        self._prev_12 = (ai if self._fast and len(ai) == 4 and all(
+            c.__class__ is int and not c & _NOT_12BIT for c in ai) else None)
         self._prev_cycle = cycle
         if missed:
             return self._overrun(t_s, cycle, missed)

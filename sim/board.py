@@ -40,6 +40,10 @@ FLOAT_SWITCH_CM = 28.0
 # An ADC reading outside this range is outside the sensor's electrical range.
 ADC_FAULT_LOW = 50
 ADC_FAULT_HIGH = 4045
+# x & _NOT_DAC == 0 exactly for the ints 0..DAC_MAX (both ranges are 12 bits)
+_NOT_DAC = ~DAC_MAX
+_NOT_ADC = ~ADC_MAX
+assert not DAC_MAX & (DAC_MAX + 1) and not ADC_MAX & (ADC_MAX + 1)
 
 
 class Plant(Protocol):
@@ -53,12 +57,17 @@ class Plant(Protocol):
 
 
 @functools.lru_cache(maxsize=4)
-def _noise_tables(seed: int) -> tuple[list[float], list[float]]:
+def _noise_tables(seed: int) -> tuple[list[float], list[float], list[tuple], list[tuple]]:
     """exchange_lockstep()'s two normal tables of coprime lengths for a board seed (drawn
-    once per seed and shared, read-only, by every board built with it)."""
+    once per seed and shared, read-only, by every board built with it), and the same values
+    as 4-tuples: a4[q] = a[4q:4q + 4], b4[j] = b[j:j + 4] (one read per period each)."""
     r = random.Random(seed)  # not a board's _rng: reseed() must not matter
     k = math.sqrt(0.5)  # the sum of one draw of each table is N(0, 1)
-    return [r.gauss(0.0, k) for _ in range(65536)], [r.gauss(0.0, k) for _ in range(65521)]
+    a = [r.gauss(0.0, k) for _ in range(65536)]
+    b = [r.gauss(0.0, k) for _ in range(65521)]
+    a4 = list(zip(a[0::4], a[1::4], a[2::4], a[3::4], strict=True))
+    b4 = list(zip(b, b[1:], b[2:], b[3:], strict=False))  # 65518 starts: j <= 65517
+    return a, b, a4, b4
 
 
 @dataclass
@@ -127,6 +136,8 @@ class TankDAQBoard:
         self._noise_a: list[float] | None = None
         self._noise_seed = seed  # the tables depend on the constructor's seed only
         self._noise_b: list[float] = []
+        self._noise_a4: list[tuple] = []
+        self._noise_b4: list[tuple] = []
         self._noise_i = 0
         self._noise_j = 0
         self._fast_adc: tuple[float, ...] = ()
@@ -180,11 +191,12 @@ class TankDAQBoard:
             a0, a1 = ao
         except (TypeError, ValueError):
             return None, (), 0, ()
-        if a0.__class__ is not int or a1.__class__ is not int:
+        # two ints in 0..4095 (any negative int has bits outside DAC_MAX too)
+        if a0.__class__ is not int or a1.__class__ is not int or (a0 | a1) & _NOT_DAC:
             a0 = int(a0)
             a1 = int(a1)
-        if not (0 <= a0 <= DAC_MAX and 0 <= a1 <= DAC_MAX):
-            return None, (), 0, ()
+            if not (0 <= a0 <= DAC_MAX and 0 <= a1 <= DAC_MAX):
+                return None, (), 0, ()
         f = self.faults
         plant = self.plant
         l0, l1, l2, l3 = plant.levels_cm()
@@ -204,11 +216,13 @@ class TankDAQBoard:
                     i = 0
                 if j > 65517:
                     j = 0
-                na, nb = self._noise_a, self._noise_b
-                l0 += n * (na[i] + nb[j])
-                l1 += n * (na[i + 1] + nb[j + 1])
-                l2 += n * (na[i + 2] + nb[j + 2])
-                l3 += n * (na[i + 3] + nb[j + 3])
+                # na[i..i+3] and nb[j..j+3] as prebuilt 4-tuples (i is a multiple of 4)
+                x0, x1, x2, x3 = self._noise_a4[i >> 2]
+                y0, y1, y2, y3 = self._noise_b4[j]
+                l0 += n * (x0 + y0)
+                l1 += n * (x1 + y1)
+                l2 += n * (x2 + y2)
+                l3 += n * (x3 + y3)
                 self._noise_i = i + 4
                 self._noise_j = j + 4
             floor = _floor  # as _sample() rounds (and half the cost of int())
@@ -216,11 +230,14 @@ class TankDAQBoard:
             c1 = floor(z1 + l1 * g1 + 0.5)
             c2 = floor(z2 + l2 * g2 + 0.5)
             c3 = floor(z3 + l3 * g3 + 0.5)
-            top = ADC_MAX
-            ai = (0 if c0 < 0 else top if c0 > top else c0,
-                  0 if c1 < 0 else top if c1 > top else c1,
-                  0 if c2 < 0 else top if c2 > top else c2,
-                  0 if c3 < 0 else top if c3 > top else c3)
+            if (c0 | c1 | c2 | c3) & _NOT_ADC:  # some count outside 0..4095: clamp
+                top = ADC_MAX
+                ai = (0 if c0 < 0 else top if c0 > top else c0,
+                      0 if c1 < 0 else top if c1 > top else c1,
+                      0 if c2 < 0 else top if c2 > top else c2,
+                      0 if c3 < 0 else top if c3 > top else c3)
+            else:
+                ai = (c0, c1, c2, c3)
         self.ao = [a0, a1]
         st = latched = self.latched
         locked = latched & (WDT_TRIPPED | ESTOP)
@@ -260,7 +277,8 @@ class TankDAQBoard:
         self._fast_gain = tuple(v / TANK_HEIGHT_CM for v in s.span_counts)
         self._fast_adc = (*s.zero_counts[:4], *self._fast_gain[:4], s.noise_cm)
         if self._noise_a is None:
-            self._noise_a, self._noise_b = _noise_tables(self._noise_seed)
+            self._noise_a, self._noise_b, self._noise_a4, self._noise_b4 = _noise_tables(
+                self._noise_seed)
 
     def prepare_lockstep(self) -> None:
         """Set up exchange_lockstep() now (its noise tables take ~50 ms to draw): the sim

@@ -136,10 +136,11 @@ class CoupledTanks:
         self.params = p = params or TankParams.matched()
         self.t = 0.0
         # Heads in the state: tank 2 is held as head2 = level + slot offset (the slot's head).
-        self._h1, self._h3, self._h4 = float(levels_cm[0]), float(levels_cm[2]), float(levels_cm[3])
         # (a level of 0 reads the same for any water below the tap: take it as empty)
         l2 = float(levels_cm[1])
-        self._head2 = l2 + p.slot_offset_cm if l2 > 0.0 else 0.0
+        # the state (h1, head2, h3, h4) as one tuple: one load and one store per step
+        self._x = (float(levels_cm[0]), l2 + p.slot_offset_cm if l2 > 0.0 else 0.0,
+                   float(levels_cm[2]), float(levels_cm[3]))
         # Hot-path constants.
         a1, a2, a3, a4 = p.area_cm2
         self._ia1, self._ia2, self._ia3, self._ia4 = 1 / a1, 1 / a2, 1 / a3, 1 / a4
@@ -233,7 +234,7 @@ class CoupledTanks:
         if dt > max_sub:
             n = int(math.ceil(dt / max_sub))
             h = dt / n
-        h1, head2, h3, h4 = self._h1, self._head2, self._h3, self._h4
+        h1, head2, h3, h4 = self._x
         top = TANK_HEIGHT_CM
         sqrt = _sqrt
         while True:  # n times (no range object: n is almost always 1)
@@ -276,7 +277,7 @@ class CoupledTanks:
             head2 = held[1] + z2 if 1 in held else head2
             h3 = held.get(2, h3)
             h4 = held.get(3, h4)
-        self._h1, self._head2, self._h3, self._h4 = h1, head2, h3, h4
+        self._x = (h1, head2, h3, h4)
         self.t = t + dt
         l2 = head2 - z2
         self._levels = levels = (h1, l2 if l2 > 0.0 else 0.0, h3, h4)
@@ -342,19 +343,15 @@ class CoupledTanks:
             return
         lv = min(max(float(level_cm), 0.0), TANK_HEIGHT_CM)
         self._held[i] = lv
-        if i == 0:
-            self._h1 = lv
-        elif i == 1:
-            self._head2 = lv + self._z2
-        elif i == 2:
-            self._h3 = lv
-        else:
-            self._h4 = lv
+        x = list(self._x)
+        x[i] = lv + self._z2 if i == 1 else lv
+        self._x = tuple(x)
         self._update_levels()
 
     def _update_levels(self) -> None:
-        l2 = self._head2 - self._z2
-        self._levels = (self._h1, l2 if l2 > 0.0 else 0.0, self._h3, self._h4)
+        h1, head2, h3, h4 = self._x
+        l2 = head2 - self._z2
+        self._levels = (h1, l2 if l2 > 0.0 else 0.0, h3, h4)
 
     @classmethod
     def at_steady_state(cls, pumps_v: tuple[float, float],

@@ -123,6 +123,48 @@ def test_virtual_runs_are_deterministic_and_chain_bumplessly():
         np.testing.assert_array_equal(cols[0][name], cols[1][name])
 
 
+class RingSink:
+    """A sink that takes packed rows, as rig.record.Recorder does (its ring, no process)."""
+
+    def __init__(self):
+        from rig.ring import SampleRing
+
+        self.ring = SampleRing(len(SAMPLE_FIELDS), 1 << 12)
+        self.push, self.push_packed = self.ring.push, self.ring.push_packed
+        self.row_struct = self.ring.row_struct
+
+    def event(self, kind, message, t_s, **data):
+        pass
+
+    def dropped(self):
+        return self.ring.dropped()
+
+
+def test_rows_packed_once_reach_a_ring_sink_as_a_list_sink_gets_them():
+    # the loop packs each row once and hands the same bytes to its columns and to a sink that
+    # takes packed rows; a list sink gets the row itself: all three must agree
+    from rig.ring import RingReader
+
+    out = []
+    for sink in (MemorySink(), RingSink()):
+        cfg, daq = rig()
+        res = make_loop(cfg, daq, sink=sink).run(mude_policy(), duration_s=30.0)
+        assert res.completed and res.n_periods == 300
+        if isinstance(sink, RingSink):
+            reader = RingReader(sink.ring.name)
+            rows = reader.take()
+            reader.close()
+            sink.ring.close()
+        else:
+            rows = np.array(sink.rows, dtype=float)
+        block = np.column_stack([res.columns[n] for n in SAMPLE_FIELDS])
+        timing = [SAMPLE_FIELDS.index(n) for n in ("wall_ns", "compute_us", "rtt_us")]
+        np.testing.assert_array_equal(rows, block)  # the columns are the rows pushed
+        out.append(np.delete(rows, timing, axis=1))  # (timing differs between two runs)
+    np.testing.assert_array_equal(out[0], out[1])
+    assert np.isfinite(out[0]).all()
+
+
 class Overrunning:
     """Holds the pumps; at given periods makes the step take `periods` * h of (virtual) time."""
 

@@ -80,6 +80,29 @@ def test_ring_drops_and_counts_when_full_and_never_blocks():
         ring.close()
 
 
+def test_ring_packed_rows_read_back_as_pushed_across_the_wrap():
+    # push_packed (the loop's one pack) and push land in the same padded slots
+    ring = SampleRing(N_FIELDS, 8)
+    reader = RingReader(ring.name)
+    try:
+        assert ring.slot_bytes % 64 == 0 and ring.slot_bytes >= 8 * N_FIELDS
+        rows = make_rows(21, 0)
+        got = []
+        for k, r in enumerate(rows):
+            ok = ring.push_packed(ring.row_struct.pack(*r)) if k % 2 else ring.push(r)
+            assert ok
+            if k % 3 == 2:
+                got.extend(reader.take().tolist())
+        got.extend(reader.take().tolist())
+        assert same(got, rows) and ring.dropped() == 0
+        for _ in range(8):
+            ring.push_packed(ring.row_struct.pack(*rows[0]))
+        assert not ring.push_packed(ring.row_struct.pack(*rows[1])) and reader.dropped() == 1
+    finally:
+        reader.close()
+        ring.close()
+
+
 def test_ring_take_across_the_wrap():
     ring = SampleRing(N_FIELDS, 8)
     reader = RingReader(ring.name)

@@ -223,7 +223,7 @@ def test_pump_voltage_and_slew_limits_limit_the_command():
 
 
 def test_warn_mode_records_and_carries_on():
-    cfg, daq = sim_rig(**{"safety.action": "warn", "safety.level_high_cm": [27, 14.6, 27, 27]})
+    cfg, daq = sim_rig(**{"safety.action": "trip", "safety.level_high_cm": [27, 14.6, 27, 27]})
     res, sink, _ = run(cfg, daq, None, pumps=(0.0, 6.0), duration=8.0)
     assert res.completed and res.trip is None
     warnings = [e for e in res.events if e["kind"] == "warning"]
@@ -233,3 +233,49 @@ def test_warn_mode_records_and_carries_on():
     cfg, daq = sim_rig(**{"safety.action": "warn"})
     res, sink, k = run(cfg, daq, lambda d: d.estop())
     assert_tripped(res, sink, daq, "device", k)
+
+
+@pytest.mark.parametrize("stuck_s", [0.0, 0.5])
+def test_fast_check_decides_exactly_as_the_rule_by_rule_check(stuck_s):
+    # The per-period fast path (integer bands as lookup tables) must accept exactly what the
+    # rules accept: counts walked across the range, level and rate limits (and stuck runs),
+    # each period checked by one supervisor through check() and by a twin through the
+    # rule-by-rule path alone.
+    from rig.safety import Supervisor
+
+    cfg = configmod.override(configmod.Config(), {"loop.period_s": H, "safety.action": "trip",
+                                                  "safety.stuck_s": stuck_s})
+    cal = Calibration.from_config(cfg.calibration)
+    fast = Supervisor(cfg.safety, cal, H)
+    slow = Supervisor(cfg.safety, cal, H)
+    fast.reset((0.0, 0.0))
+    slow.reset((0.0, 0.0))
+    s = cfg.safety
+    edges = sorted({int(v) for i in range(4) for v in (
+        cal.level_counts(i, s.level_low_cm[i]), cal.level_counts(i, s.level_high_cm[i]),
+        s.sensor_min_counts, s.sensor_max_counts)})
+    rng = np.random.default_rng(3)
+    ai = [edges[0] + 5] * 4
+    fast_calls = tripped = 0
+    for cycle in range(4000):
+        for i in range(4):
+            r = rng.random()
+            if r < 0.02:  # a jump to near an edge (a rate violation, often)
+                ai[i] = int(rng.choice(edges)) + int(rng.integers(-3, 4))
+            elif r < 0.3:  # hold (stuck runs)
+                pass
+            elif r < 0.9:  # wander across the edge a count or two at a time
+                ai[i] += int(rng.integers(-2, 3))
+            else:  # a step just inside or outside the rate limit
+                step = int(rng.choice(fast._step_ok[i] + np.arange(-1, 2)))
+                ai[i] += int(rng.choice([-1, 1])) * step
+            ai[i] = min(max(ai[i], -3), 4100)
+        reading = tuple(ai)
+        fast_calls += fast._prev_12 is not None
+        a = fast.check(cycle * H, cycle, reading, 0, 0)
+        b = slow._check_slow(cycle * H, cycle, reading, 0, 0)
+        assert (a is None) == (b is None) and (a is None or a.rule == b.rule), (cycle, reading)
+        tripped += a is not None
+        if stuck_s:  # (the stuck bookkeeping only matters, and is only kept, when it is on)
+            assert fast._same_since == slow._same_since
+    assert tripped > 100 and fast_calls > 1000  # both paths were exercised

@@ -151,6 +151,20 @@ def test_spills_at_the_rim_and_empties_without_going_negative():
     assert all(math.isfinite(lv) for lv in plant.levels_cm())
 
 
+def test_step_returns_the_levels_it_leaves_and_hold_overrides_them():
+    # the board's lock-step path takes the levels from step() instead of asking again
+    plant = CoupledTanks.at_steady_state((1.5, 1.75))
+    for k in range(50):
+        levels = plant.step(H, (1.5, 1.75 + 0.01 * k))
+        assert levels == plant.levels_cm() and levels is plant.levels_cm()
+    assert plant.step(0.0, (3.0, 3.0)) is None and plant.levels_cm() == levels
+    plant.hold(2, 12.5)
+    assert plant.levels_cm()[1] == 12.5
+    assert plant.step(H, (0.0, 12.0))[1] == 12.5  # held whatever flows
+    plant.hold(2, None)
+    assert plant.step(H, (0.0, 12.0))[1] > 12.5
+
+
 def test_from_config_uses_the_plant_section():
     from rig import config
 

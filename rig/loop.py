@@ -117,19 +117,21 @@ class RunResult:
                 "trip": self.trip}
 
 
-def _pct(x: np.ndarray, q: float) -> float:
-    return float(np.percentile(x, q)) if len(x) else NAN
+def _pcts(x: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    """np.percentile at several q in one pass (the same values as one call per q)."""
+    return [float(v) for v in np.percentile(x, qs)] if len(x) else [NAN] * len(qs)
 
 
 def timing_summary(columns: dict[str, np.ndarray], cycles: int, missed: int) -> dict:
     lat, comp, rtt = columns["lateness_us"], columns["compute_us"], columns["rtt_us"]
+    l50, l99, l999 = _pcts(lat, (50, 99, 99.9))
+    c50, c99 = _pcts(comp, (50, 99))
+    r50, r99 = _pcts(rtt, (50, 99))
     return {
-        "lateness_us": {"p50": _pct(lat, 50), "p99": _pct(lat, 99), "p999": _pct(lat, 99.9),
+        "lateness_us": {"p50": l50, "p99": l99, "p999": l999,
                         "max": float(lat.max()) if len(lat) else NAN},
-        "compute_us": {"p50": _pct(comp, 50), "p99": _pct(comp, 99),
-                       "max": float(comp.max()) if len(comp) else NAN},
-        "rtt_us": {"p50": _pct(rtt, 50), "p99": _pct(rtt, 99),
-                   "max": float(rtt.max()) if len(rtt) else NAN},
+        "compute_us": {"p50": c50, "p99": c99, "max": float(comp.max()) if len(comp) else NAN},
+        "rtt_us": {"p50": r50, "p99": r99, "max": float(rtt.max()) if len(rtt) else NAN},
         "missed": int(missed),
         "cycles": int(cycles),
     }
@@ -227,7 +229,8 @@ class ControlLoop:
             self._zero_outputs()
         self._drain_link_events(NAN)
         arr = data[: self._n_rows]
-        columns = {name: arr[:, i].copy() for i, name in enumerate(SAMPLE_FIELDS)}
+        # views into this run's own rows (a copy per column took ~30 ms per 200 000 rows)
+        columns = {name: arr[:, i] for i, name in enumerate(SAMPLE_FIELDS)}
         n_rows = arr.shape[0]
         timing = timing_summary(columns, k_done, missed_total)
         timing["link_errors"] = sum(1 for e in self._events if e["kind"] == "link_error")

@@ -164,6 +164,8 @@ class ControlLoop:
         self._cycle = 0  # period index since the loop was created
         self._stop: str | None = None
         self._events: list[dict] = []
+        self._tables: tuple[list[float], ...] = ()
+        self._tables_for: Calibration | None = None
         # called with t_s about once per second of run time (between periods; keep it short)
         self.progress: Callable[[float], None] | None = None
 
@@ -275,14 +277,7 @@ class ControlLoop:
         perf = time.perf_counter
         realtime = clock.realtime
         fs0, fs1 = (float(v) for v in cal.pump_full_scale_v[:2])
-        # counts -> cm and V as lookup tables over the 12-bit range, filled by
-        # drivers.calibration itself (bit-identical values; a list index costs a third of the
-        # int-float arithmetic per period)
-        table = [cal.levels_cm((c, c, c, c)) for c in range(DAC_MAX + 1)]
-        lt0, lt1, lt2, lt3 = ([t[i] for t in table] for i in range(4))
-        table = [cal.pump_volts((c, c)) for c in range(DAC_MAX + 1)]
-        vt0, vt1 = ([t[i] for t in table] for i in range(2))
-        del table
+        lt0, lt1, lt2, lt3, vt0, vt1 = self._count_tables()
         levels_cm, pump_volts = cal.levels_cm, cal.pump_volts
         expf = float(experiment)
         cycle0 = self._cycle
@@ -407,6 +402,21 @@ class ControlLoop:
         return None, "duration", min(k, n_total), missed_total
 
     # ------------------------------------------------------------------ helpers
+    def _count_tables(self) -> tuple[list[float], ...]:
+        """counts -> cm (4 sensors) and V (2 pumps) as lookup tables over the 12-bit range,
+        filled by drivers.calibration itself (bit-identical values; a list index costs a third
+        of the int-float arithmetic per period). Built at the first run (~10 ms), kept for
+        the calibration they were built from."""
+        cal = self.cal
+        if self._tables_for is not cal:
+            table = [cal.levels_cm((c, c, c, c)) for c in range(DAC_MAX + 1)]
+            levels = [[t[i] for t in table] for i in range(4)]
+            table = [cal.pump_volts((c, c)) for c in range(DAC_MAX + 1)]
+            volts = [[t[i] for t in table] for i in range(2)]
+            self._tables = (*levels, *volts)
+            self._tables_for = cal
+        return self._tables
+
     def _first_status(self, raw, t_s: float) -> int:
         """A watchdog trip latched while the host was idle between runs is cleared (and
         recorded); anything else (ESTOP) is left for the supervisor to trip on."""

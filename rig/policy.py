@@ -168,6 +168,7 @@ class MudePolicy:
         self._sent = 0.0
         # the profiles' current segments: (value, lo, hi), asked again when t leaves [lo, hi)
         self._sp = self._dv = (NAN, math.inf, -math.inf)
+        self._pair = -1  # start(): 0 or 1 = the pump pair is built directly around mv
 
     @classmethod
     def from_design(cls, design, *, u0: float, y0: float, u_min: float, u_max: float,
@@ -184,6 +185,8 @@ class MudePolicy:
                               self.setpoint.value(0.0))
         self._first = True
         self._sp = self._dv = (NAN, math.inf, -math.inf)
+        self._pair = (self.mv if self.disturbance is None and len(self._hold) == 2
+                      and self.mv in (0, 1) else -1)
 
     def step(self, t_s: float, reading: Reading) -> Command:
         ctrl = self.controller
@@ -197,22 +200,19 @@ class MudePolicy:
         if not lo <= t_s < hi:
             self._sp = c, lo, hi = self.setpoint.segment(t_s)
         u = self._sent = ctrl.step(reading.levels_cm[self.cv], c)
-        hold, mv = self._hold, self.mv
-        if self.disturbance is not None:
-            d, lo, hi = self._dv
-            if not lo <= t_s < hi:
-                self._dv = d, lo, hi = self.disturbance.segment(t_s)
-            pumps = list(hold)
-            pumps[mv] = u
-            pumps[self.dist] = d
-            pumps = tuple(pumps)
-        elif mv == 1 and len(hold) == 2:  # the TankDAQ, pump 2
-            pumps = (hold[0], u)
-        elif mv == 0 and len(hold) == 2:
-            pumps = (u, hold[1])
+        pair = self._pair
+        if pair == 1:  # the TankDAQ's two pumps, no disturbance profile: build the pair
+            pumps = (self._hold[0], u)
+        elif pair == 0:
+            pumps = (u, self._hold[1])
         else:
-            pumps = list(hold)
-            pumps[mv] = u
+            pumps = list(self._hold)
+            pumps[self.mv] = u
+            if self.disturbance is not None:
+                d, lo, hi = self._dv
+                if not lo <= t_s < hi:
+                    self._dv = d, lo, hi = self.disturbance.segment(t_s)
+                pumps[self.dist] = d
             pumps = tuple(pumps)
         inner = ctrl.inner  # its internals after the step (MudeController.r_prime etc.)
         return Command(pumps, c, inner.r_prime, inner.dhat, inner.u + ctrl.u0)

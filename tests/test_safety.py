@@ -223,7 +223,7 @@ def test_pump_voltage_and_slew_limits_limit_the_command():
 
 
 def test_warn_mode_records_and_carries_on():
-    cfg, daq = sim_rig(**{"safety.action": "trip", "safety.level_high_cm": [27, 14.6, 27, 27]})
+    cfg, daq = sim_rig(**{"safety.action": "warn", "safety.level_high_cm": [27, 14.6, 27, 27]})
     res, sink, _ = run(cfg, daq, None, pumps=(0.0, 6.0), duration=8.0)
     assert res.completed and res.trip is None
     warnings = [e for e in res.events if e["kind"] == "warning"]

@@ -40,6 +40,10 @@ def test_bench_loop_json_has_the_issue_keys_and_records_every_row(tmp_path):
     assert {"fifo_priority", "cpu", "memory_locked", "other_threads", "refused"} <= set(g)
     assert g["other_threads"] == []  # nothing shares the loop's GIL during the benchmark
     assert r["bare"]["cycles"] == 200
+    host = r["host"]
+    assert host["witness"] == (helper_cpus(-1) is not None)
+    assert host["episodes"] >= host["coincident"] >= host["coincident_missed"]
+    assert isinstance(host["rt_neighbours"], list) and isinstance(host["steal_ms"], dict)
 
 
 def _group_members(pgid: int) -> list[int]:
@@ -84,3 +88,58 @@ def _cmdline(pid: int) -> str:
             return f.read().replace(b"\0", b" ").decode(errors="replace").strip()
     except OSError:
         return ""
+
+
+def test_host_attribution_counts_the_stalls_the_other_core_saw_too():
+    import numpy as np
+
+    from rig.benchmarks.loop import host_attribution
+
+    h = 1e-3
+    off = 1_000_000_000
+    t = np.arange(10) * h + 5.0  # wake-ups on the monotonic clock
+    lat = np.zeros(10)
+    missed = np.zeros(10)
+    lat[2] = 400.0  # a stall episode [5.0016, 5.002]
+    lat[5], missed[5] = 200.0, 3.0  # skipped 3 periods: [5.0018, 5.005]
+    lat[8] = 350.0  # [5.00765, 5.008]: the witness saw nothing then
+    cols = {"lateness_us": lat, "missed": missed, "wall_ns": t * 1e9 + off}
+    witness = {"stalls": [[5.0017, 0.0005], [5.004, 0.0004], [6.0, 0.001]], "fifo": True}
+    r = host_attribution(cols, off, h, witness)
+    assert r["episodes"] == 3 and r["episodes_missed"] == 1
+    assert r["coincident"] == 2 and r["coincident_missed"] == 1
+    assert r["missed_in_coincident"] == 3 and r["witness_stalls"] == 3
+    assert host_attribution(cols, off, h, {})["coincident"] == 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux scheduling")
+def test_witness_names_real_time_threads_on_the_loop_core():
+    from rig.benchmarks.loop import start_witness, stop_witness
+    from rig.rt import loop_cpu
+
+    cpus, core = helper_cpus(-1), loop_cpu(-1)
+    if cpus is None:
+        pytest.skip("one core only")
+    rival = subprocess.Popen([sys.executable, "-c",
+                              "import os, sys, time\n"
+                              f"os.sched_setaffinity(0, {{{core}}})\n"
+                              "try:\n"
+                              "    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))\n"
+                              "except OSError:\n"
+                              "    sys.exit(3)\n"
+                              "print('ok', flush=True)\n"
+                              "time.sleep(30)\n"], stdout=subprocess.PIPE, text=True)
+    try:
+        if rival.stdout.readline().strip() != "ok":
+            pytest.skip("SCHED_FIFO not allowed here")
+        with contextlib.ExitStack() as stack:
+            w = start_witness(stack, cpus, 1, core)
+            time.sleep(1.5)
+            seen = stop_witness(w)
+    finally:
+        rival.kill()
+        rival.wait()
+    assert seen["periods"] > 500  # 1 ms periods for 1.5 s, minus its scans
+    mine = [n for n in seen["rt_neighbours"] if n["pid"] == rival.pid]
+    assert mine and mine[0]["priority"] == 1
+    assert all(n["pid"] != os.getpid() for n in seen["rt_neighbours"])

@@ -15,13 +15,19 @@ skipped (hard loop) or lost against the schedule (naive loop: drift / period).
 Host stalls (lateness over 300 us) are listed, not hidden: this VM's host stalls the guest
 for 0.4-1.6 ms now and then and no guest setting prevents it. To tell the host's stalls from
 the loop's, the same run also times a bare loop: the same deadlines, clock and real-time
-settings with no work at all (`bare`).
+settings with no work at all (`bare`), and during the hard loop a witness loop runs on the
+other core(s) (rig.benchmarks.witness): a stall of the hard loop that the witness had at the
+same instant is the whole VM's (`host.coincident`); the witness also names other programs'
+real-time threads on the loop's core (`host.rt_neighbours`: on a shared machine another
+SCHED_FIFO 80 test pinned to the same core delays the loop's wake-ups by milliseconds).
+The recorder process, the Rerun server and the witness run on the cores the loop is not on.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import math
 import tempfile
 import time
@@ -99,6 +105,74 @@ def start_rerun_server(stack: contextlib.ExitStack, cpus: set[int] | None = None
                 break
         time.sleep(0.1)
     return f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def start_witness(stack: contextlib.ExitStack, cpus: set[int] | None, priority: int,
+                  loop_cpu: int | None, period_s: float = 1e-3):
+    """The stall witness (rig.benchmarks.witness) on `cpus`; None when there is no other core.
+    Stopped by stop_witness(), or killed when `stack` closes."""
+    import os
+    import subprocess
+    import sys
+
+    if not cpus:
+        return None
+    proc = subprocess.Popen([sys.executable, "-m", "rig.benchmarks.witness", str(period_s),
+                             str(max(1, priority)), ",".join(map(str, sorted(cpus))),
+                             str(os.getpid()), str(-1 if loop_cpu is None else loop_cpu)],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    stack.callback(lambda: proc.poll() is None and (proc.kill(), proc.wait()))
+    proc.stdout.readline()  # {"ready": true}: pinned and timing
+    return proc
+
+
+def stop_witness(proc) -> dict:
+    if proc is None:
+        return {}
+    proc.stdin.close()
+    line = proc.stdout.readline()
+    proc.wait(10)
+    return json.loads(line) if line.strip() else {}
+
+
+def steal_ms() -> dict[int, float]:
+    """Per-core steal time so far (/proc/stat), ms: time the host ran something else while
+    this virtual CPU wanted to run (only what the host accounts; {} when not available)."""
+    import os
+
+    out: dict[int, float] = {}
+    try:
+        tick_ms = 1e3 / os.sysconf("SC_CLK_TCK")
+        with open("/proc/stat") as f:
+            for line in f:
+                p = line.split()
+                if p and p[0].startswith("cpu") and p[0] != "cpu" and len(p) > 8:
+                    out[int(p[0][3:])] = int(p[8]) * tick_ms
+    except (OSError, ValueError):
+        return {}
+    return out
+
+
+def host_attribution(columns: dict, offset_ns: int, h: float, witness: dict) -> dict:
+    """Which of the hard loop's stall episodes (a wake-up over STALL_US late, or skipped
+    periods) overlap in time a stall of the witness on another core: those the whole VM had."""
+    import numpy as np
+
+    lat = columns["lateness_us"]
+    missed = columns["missed"]
+    rows = np.flatnonzero((lat > STALL_US) | (missed > 0))
+    wake = (columns["wall_ns"][rows] - offset_ns) * 1e-9
+    start = wake - lat[rows] * 1e-6 - missed[rows] * h
+    w = np.asarray(witness.get("stalls") or np.zeros((0, 2)), dtype=float).reshape(-1, 2)
+    tol = 0.5e-3
+    both = np.zeros(len(rows), dtype=bool)
+    for i in range(len(rows)):
+        both[i] = bool(((w[:, 0] <= wake[i] + tol) & (w[:, 0] + w[:, 1] >= start[i] - tol)).any())
+    m = missed[rows]
+    return {"episodes": int(len(rows)), "episodes_missed": int((m > 0).sum()),
+            "coincident": int(both.sum()), "coincident_missed": int((both & (m > 0)).sum()),
+            "missed_in_coincident": int(m[both].sum()), "witness_stalls": int(len(w)),
+            "witness_fifo": bool(witness.get("fifo", False))}
 
 
 def open_bench_rig(stack: contextlib.ExitStack, args: argparse.Namespace, cfg, name: str, *,
@@ -224,7 +298,7 @@ def run(args: argparse.Namespace):
     from rig.clock import WallClock
     from rig.commands.common import resolve_config
     from rig.loop import ControlLoop
-    from rig.rt import RealtimeSettings, helper_cpus
+    from rig.rt import RealtimeSettings, helper_cpus, loop_cpu
 
     if not args.rate > 0:
         raise ValueError("--rate must be > 0")
@@ -250,7 +324,21 @@ def run(args: argparse.Namespace):
         # the free-running plant integrates all the time since its last exchange in the next
         # one: catch it up now, not in the first period (a real rig has no such cost)
         daq.exchange((0, 0))
+        witness = start_witness(stack, helper_cpus(cfg.loop.cpu), cfg.loop.priority - 10,
+                                loop_cpu(cfg.loop.cpu))
+        steal0 = steal_ms()
         res = loop.run(bench_policy(cfg, h), duration_s=args.duration)
+        steal1 = steal_ms()
+        seen = stop_witness(witness)
+        host = host_attribution(res.columns, loop.clock.wall_ns(0.0), h, seen)
+        host["witness"] = witness is not None
+        t_run0 = (res.columns["wall_ns"][0] - loop.clock.wall_ns(0.0)) * 1e-9 if res.n_periods \
+            else 0.0
+        host["rt_neighbours"] = [
+            {**n, "first_s": round(n["first_s"] - t_run0, 1),
+             "last_s": round(n.get("last_s", n["first_s"]) - t_run0, 1)}
+            for n in seen.get("rt_neighbours", [])]
+        host["steal_ms"] = {c: round(steal1[c] - steal0.get(c, 0.0), 1) for c in steal1}
         lat = res.columns["lateness_us"]
         wall = res.columns["wall_ns"]
         cyc = res.columns["cycle"]
@@ -268,7 +356,7 @@ def run(args: argparse.Namespace):
             "drift_us": float(drift_us), "compute_us": t["compute_us"], "rtt_us": t["rtt_us"],
             "stalls": stalls[:50], "n_stalls": len(stalls), "reason": res.reason,
             "realtime": loop.realtime.granted if loop.realtime else {},
-            "spin_us": spin_us, "duration_s": args.duration,
+            "spin_us": spin_us, "duration_s": args.duration, "host": host,
         }
         naive = naive_loop(daq, cal, bench_policy(cfg, h), sink, h, naive_s)
         bare = bare_loop(h, naive_s, spin_us * 1e-6, cfg, cpu_latency_us=args.cpu_latency_us)
@@ -296,6 +384,20 @@ def run(args: argparse.Namespace):
         lines.append(f"  host stalls over {STALL_US:g} us: {len(stalls)} (worst: "
                      + ", ".join(f"{s['lateness_us']:.0f} us at {s['t_s']:.1f} s" for s in worst)
                      + ")")
+    if host["witness"]:
+        lines.append(f"  host: {host['episodes']} stall episodes of the hard loop "
+                     f"({host['episodes_missed']} with skipped periods); {host['coincident']} of "
+                     f"them ({host['coincident_missed']} with skipped periods, "
+                     f"{host['missed_in_coincident']} of the {hard['missed']} missed) at the same "
+                     f"time as one of the {host['witness_stalls']} stalls of a witness loop on "
+                     f"another core (the whole VM stopped); steal ms per core {host['steal_ms']}")
+    rivals = [n for n in host.get("rt_neighbours", [])
+              if n["priority"] >= (hard["realtime"].get("fifo_priority") or 0)]
+    if rivals:
+        lines.append("  other programs' real-time threads at the loop's priority or above on its "
+                     "core during the run (they delay its wake-ups while they run): "
+                     + ", ".join(f"{n['comm']} (pid {n['pid']}, FIFO/RR {n['priority']}, "
+                                 f"{n['first_s']:g}-{n['last_s']:g} s)" for n in rivals[:8]))
     if res.reason != "duration":
         lines.append(f"  the hard loop stopped early: {res.reason}")
     lines.append(f"  compute p99 {hard['compute_us']['p99']:.1f} us, rtt p99 "

@@ -62,6 +62,7 @@ dt exceeds `max_substep_s` (then it substeps). Low heads use a linear (laminar) 
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import dataclass, replace
 
 _sqrt = math.sqrt
@@ -165,8 +166,10 @@ class CoupledTanks:
         n = _RING
         self._mask = n - 1
         q0 = p.pump_flow(1, pumps_v[1])
-        self._rt = [-math.inf] * n
-        self._ru = [q0] * n
+        # C doubles, not lists of float objects: storing a step's values then frees nothing
+        # (a list slot would drop a float object written 65 536 steps ago, a cache miss)
+        self._rt = array("d", [-math.inf]) * n
+        self._ru = array("d", [q0]) * n
         self._w = 1  # next write index; [0] holds the initial segment
         self._r = 0  # oldest segment the time walk may still need
         self._dt_fixed = -1.0  # the constant step the index path is set up for

@@ -49,14 +49,16 @@ assert not DAC_MAX & (DAC_MAX + 1) and not ADC_MAX & (ADC_MAX + 1)
 class Plant(Protocol):
     """What the board needs of a plant (sim.tanks.CoupledTanks is the real one)."""
 
-    def step(self, dt: float, pumps_v: tuple[float, float]) -> None:
-        """Advance by dt seconds with these pump voltages held constant."""
+    def step(self, dt: float, pumps_v: tuple[float, float]
+             ) -> tuple[float, float, float, float] | None:
+        """Advance by dt seconds with these pump voltages held constant; may return the new
+        levels_cm() (saves the lock-step exchange a call), else None."""
 
     def levels_cm(self) -> tuple[float, float, float, float]:
         """True levels of tanks 1..4, cm."""
 
 
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=2)  # ~12 MB per seed
 def _noise_tables(seed: int) -> tuple[list[float], list[float], list[tuple], list[tuple]]:
     """exchange_lockstep()'s two normal tables of coprime lengths for a board seed (drawn
     once per seed and shared, read-only, by every board built with it), and the same values

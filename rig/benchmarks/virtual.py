@@ -87,8 +87,10 @@ def run(args: argparse.Namespace):
 
 
 SIM = "simulated rig: board, plant, backend (sim/, drivers/sim.py)"
+MUDE = "MUDE policy (rig/policy.py, rig/mude.py, rig/discrete.py)"
 PARTS = (("sim/", SIM), ("drivers/", SIM), ("random.py", SIM),
-         ("rig/loop.py", "control loop (rig/loop.py)"), ("rig/policy.py", "MUDE policy"),
+         ("rig/loop.py", "control loop (rig/loop.py)"), ("rig/policy.py", MUDE),
+         ("rig/mude.py", MUDE), ("rig/discrete.py", MUDE),
          ("rig/safety.py", "supervisor"), ("rig/ring.py", "recorder ring push"),
          ("rig/record.py", "recorder ring push"), ("rig/clock.py", "control loop (rig/loop.py)"))
 
@@ -102,7 +104,8 @@ def _by_part(stats) -> list[tuple[str, float]]:
     (struct.pack_into, perf_counter...) goes to the part that called it."""
     totals: dict[str, float] = {}
     for (path, _line, _func), (_cc, _nc, tt, _ct, callers) in stats.stats.items():
-        if path == "~" and callers:
+        # builtins ("~") and generated code (a dataclass's __init__, "<string>") go to callers
+        if path in ("~", "<string>") and callers:
             for (cpath, _l, _f), (_a, _b, ctt, _d) in callers.items():
                 totals[_part(cpath)] = totals.get(_part(cpath), 0.0) + ctt
         else:

@@ -275,7 +275,7 @@ class ControlLoop:
         floor = math.floor  # = int() for the non-negative values it rounds here
         dac_max = DAC_MAX
         perf = time.perf_counter
-        realtime = clock.realtime
+        late_us = 1e6 if clock.realtime else 0.0  # lateness is recorded in real time only
         fs0, fs1 = (float(v) for v in cal.pump_full_scale_v[:2])
         lt0, lt1, lt2, lt3, vt0, vt1 = self._count_tables()
         levels_cm, pump_volts = cal.levels_cm, cal.pump_volts
@@ -327,7 +327,8 @@ class ControlLoop:
                 started = True
                 status = self._first_status(raw, t_s)
                 sup.reset(cal.pump_volts(raw.ao_applied))
-            v = check(t_s, cycle0 + k, ai, status, missed)
+            cycle = cycle0 + k
+            v = check(t_s, cycle, ai, status, missed)
             if v is not None:
                 self._trip(v, t_s)
                 row = self._trip_row(raw, t_s, cycle0 + k, int(wake * 1e9) + wall_off, late,
@@ -375,10 +376,10 @@ class ControlLoop:
             tc = perf()
             rtt = tx - tw
             # one row, in rig.sample.SAMPLE_FIELDS order (checked at import, _ROW_ORDER)
-            row = [t_s, cycle0 + k, floor(wake * 1e9) + wall_off, expf,
+            row = [t_s, cycle, floor(wake * 1e9) + wall_off, expf,
                    l0, l1, l2, l3, a0, a1, a2, a3, u0, u1, v0, v1,
                    cmd.setpoint_cm, cmd.r_prime, cmd.dhat, cmd.u, status,
-                   late * 1e6 if realtime else 0.0, (tc - tx) * 1e6, rtt * 1e6, missed]
+                   late * late_us, (tc - tx) * 1e6, rtt * 1e6, missed]
             b = pack(*row)
             o = n_rows * row_bytes
             buf[o:o + row_bytes] = b

@@ -164,7 +164,6 @@ class MudePolicy:
         self.disturbance = disturbance
         self.cv, self.mv, self.dist, self.n_ao = cv, mv, dist, n_ao
         self._hold = [0.0] * n_ao
-        self._first = True
         self._sent = 0.0
         # the profiles' current segments: (value, lo, hi), asked again when t leaves [lo, hi)
         self._sp = self._dv = (NAN, math.inf, -math.inf)
@@ -183,19 +182,18 @@ class MudePolicy:
         self._hold = [float(v) for v in reading.pumps_applied_v[: self.n_ao]]
         self.controller.reset(reading.levels_cm[self.cv], reading.pumps_applied_v[self.mv],
                               self.setpoint.value(0.0))
-        self._first = True
+        self._sent = float(reading.pumps_applied_v[self.mv])
         self._sp = self._dv = (NAN, math.inf, -math.inf)
         self._pair = (self.mv if self.disturbance is None and len(self._hold) == 2
                       and self.mv in (0, 1) else -1)
 
     def step(self, t_s: float, reading: Reading) -> Command:
         ctrl = self.controller
-        if self._first:
-            self._first = False
-        else:  # what the board applied of the previous step's command (as feed_back())
-            sent, applied = self._sent, reading.pumps_applied_v[self.mv]
-            if applied - sent > DAC_ROUNDING_V or sent - applied > DAC_ROUNDING_V:
-                ctrl.applied(applied)
+        # what the board applied of the previous step's command (as feed_back()); before the
+        # first step _sent is what start() saw applied, so nothing is fed back
+        sent, applied = self._sent, reading.pumps_applied_v[self.mv]
+        if applied - sent > DAC_ROUNDING_V or sent - applied > DAC_ROUNDING_V:
+            ctrl.applied(applied)
         c, lo, hi = self._sp
         if not lo <= t_s < hi:
             self._sp = c, lo, hi = self.setpoint.segment(t_s)

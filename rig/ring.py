@@ -53,6 +53,16 @@ def _attach(name: str) -> shared_memory.SharedMemory:
         resource_tracker.register = register  # type: ignore[assignment]
 
 
+class _PackedCounter:  # pragma: no cover - big-endian hosts
+    """SampleRing's write counter where native order is not the header's little-endian."""
+
+    def __init__(self, buf, offset: int) -> None:
+        self.buf, self.offset = buf, offset
+
+    def __setitem__(self, _i: int, value: int) -> None:
+        _U64.pack_into(self.buf, self.offset, value)
+
+
 class SampleRing:
     """Producer side. Owns (creates and unlinks) the shared-memory segment."""
 
@@ -77,7 +87,8 @@ class SampleRing:
         self._pack_u64 = _U64.pack_into
         # the write counter as a native uint64 view (an item store costs half a pack_into);
         # the header is little-endian, so only where native order is little-endian
-        self._wcount = self._buf[_W:_W + 8].cast("Q") if sys.byteorder == "little" else None
+        self._wcount = (self._buf[_W:_W + 8].cast("Q") if sys.byteorder == "little"
+                        else _PackedCounter(self._buf, _W))
         self._mask = capacity - 1
         self._w = 0
         self._r_seen = 0  # last read count seen: look at shared memory only when it seems full
@@ -94,11 +105,7 @@ class SampleRing:
                 return False
         self._pack_row(self._buf, HEADER + (w & self._mask) * self.slot_bytes, *row)
         self._w = w = w + 1
-        wc = self._wcount
-        if wc is not None:
-            wc[0] = w
-        else:  # pragma: no cover - big-endian hosts
-            self._pack_u64(self._buf, _W, w)
+        self._wcount[0] = w
         return True
 
     def push_packed(self, row: bytes) -> bool:
@@ -113,11 +120,7 @@ class SampleRing:
         o = HEADER + (w & self._mask) * self.slot_bytes
         self._buf[o:o + self._row_bytes] = row  # the slot first, then the counter
         self._w = w = w + 1
-        wc = self._wcount
-        if wc is not None:
-            wc[0] = w
-        else:  # pragma: no cover - big-endian hosts
-            self._pack_u64(self._buf, _W, w)
+        self._wcount[0] = w
         return True
 
     @property
@@ -135,9 +138,9 @@ class SampleRing:
         """Release and unlink the segment (the consumer keeps its own mapping until it closes)."""
         if self._shm is None:
             return
-        if self._wcount is not None:
+        if isinstance(self._wcount, memoryview):
             self._wcount.release()
-            self._wcount = None
+        self._wcount = None
         self._buf.release()
         self._buf = None
         self._shm.close()

@@ -77,6 +77,11 @@ class SampleRing:
                                                size=HEADER + capacity * self.slot_bytes)
         self.name = self._shm.name
         self._buf = self._shm.buf
+        # every page touched now, at start-up, not on a push in a period (a first write to a
+        # page of the segment is a page fault: some microseconds each here)
+        pages = np.frombuffer(self._buf, dtype=np.uint8)
+        pages[::4096] = 0
+        del pages
         for off in (_W, _R, _DROPPED):
             _U64.pack_into(self._buf, off, 0)
         _U64.pack_into(self._buf, _NF, n_fields)

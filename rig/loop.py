@@ -66,6 +66,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import math
+import mmap
 import signal
 import struct
 import threading
@@ -115,6 +116,22 @@ class RunResult:
         return {"completed": self.completed, "reason": self.reason,
                 "n_periods": self.n_periods, "timing": self.timing, "events": self.events,
                 "trip": self.trip}
+
+
+_POPULATE_MAX = 64 << 20  # bytes: a run's row buffer up to this size is faulted in at once
+
+
+def _row_buffer(n_rows: int) -> np.ndarray:
+    """Room for n_rows rows. Up to _POPULATE_MAX its pages are mapped in one go (MAP_POPULATE:
+    here about a third of the cost of taking their page faults one by one in the periods, and
+    none of it inside a period); a larger buffer is left to fill in as the run goes."""
+    nbytes = n_rows * N_FIELDS * 8
+    flag = getattr(mmap, "MAP_POPULATE", 0)
+    if flag and 0 < nbytes <= _POPULATE_MAX:
+        with contextlib.suppress(OSError, ValueError):
+            m = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | flag)
+            return np.frombuffer(m, dtype=np.float64).reshape(n_rows, N_FIELDS)
+    return np.empty((n_rows, N_FIELDS))
 
 
 def _pcts(x: np.ndarray, qs: tuple[float, ...]) -> list[float]:
@@ -197,7 +214,7 @@ class ControlLoop:
                 self._event("realtime", "real-time settings refused: "
                             + ", ".join(granted["refused"]), 0.0, granted=granted)
         # this run's rows, preallocated (n_total rows at most; untouched pages cost nothing)
-        data = np.empty((n_total, N_FIELDS))
+        data = _row_buffer(n_total)
         if self.clock.realtime:  # touch every page now, not in a period (page faults)
             data.fill(NAN)
         self._n_rows = 0

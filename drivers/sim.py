@@ -9,8 +9,9 @@ plant. Two timing modes:
   deterministic for a given seed.
 - free-running (`realtime=True`): the plant follows the wall clock, like a real rig.
 
-`exchange()` is on the virtual-time hot path (>= 100 000 periods per second for the whole
-loop), so in lock-step it calls the board's lock-free fast path and builds one RawReading.
+`exchange()` is on the virtual-time hot path (the whole loop's target: 100 000 periods per
+second, `rig bench virtual`), so in lock-step it calls the board's lock-free fast path and
+builds one RawReading.
 Tests and the sequencer reach the board through `.board` to inject faults
 (`daq.board.faults.float_switch = True`, `.stuck[ch] = counts`, `.open_wire.add(ch)`).
 """

@@ -263,9 +263,10 @@ class ControlLoop:
     # ------------------------------------------------------------------ the periods
     def _periods(self, policy: Policy, n_total: int, experiment: int, data: np.ndarray
                  ) -> tuple[Violation | None, str, int, int]:
-        """The periods of one run. Written for speed (virtual time runs >= 100 000 periods
-        per second): locals only, the 4 sensors and 2 pumps of the TankDAQ unrolled, the row
-        built as one list literal in SAMPLE_FIELDS order."""
+        """The periods of one run. Written for speed (the virtual-time target is 100 000
+        periods per second; `rig bench virtual` prints the figure): locals only, the 4 sensors
+        and 2 pumps of the TankDAQ unrolled, the row built as one list literal in
+        SAMPLE_FIELDS order and packed once."""
         h = self.h
         clock, daq, sup, sink, cal = self.clock, self.daq, self.supervisor, self.sink, self.cal
         wait_until, now = clock.wait_until, clock.now

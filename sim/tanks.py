@@ -49,9 +49,10 @@ Consequences worth knowing on the bench: a tank-2 reading of 0 cm may hide up to
 start empty unless plant.initial_level_cm says otherwise (`CoupledTanks.at_steady_state` starts
 settled at given pump voltages).
 
-Speed: `step()` is on the virtual-time hot path (>= 100 000 periods per second for the whole
-loop), so it uses plain floats and local variables, allocates one tuple (the levels) per
-call, keeps the delay line as a preallocated ring buffer of floats (one segment per step: with
+Speed: `step()` is on the virtual-time hot path (the whole loop's target: 100 000 periods
+per second, `rig bench virtual`), so it uses plain floats and local variables, allocates two
+tuples (the state and the levels, which it returns) per call, keeps the delay line as a
+preallocated ring of C doubles (one segment per step: with
 a constant step the delayed flow is two indexed reads with fixed weights, with a varying step
 the segments are walked by time), and integrates with one explicit Euler step per call unless
 dt exceeds `max_substep_s` (then it substeps). Low heads use a linear (laminar) law below

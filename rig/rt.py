@@ -19,7 +19,14 @@ Process-wide, measured on this 2-core VM (`rig bench loop`):
   of a 1 kHz run without it; none with it). It costs 15-60 ms, so it is done once per process
   when the settings are created (the loop creates them in its constructor), not at the start
   of every run, and it stays for the life of the process: a process that runs a real-time
-  loop keeps its memory resident (a few hundred MB with numpy and scipy loaded).
+  loop keeps its memory resident (a few hundred MB with numpy and scipy loaded). Not done
+  under a finite RLIMIT_MEMLOCK (an ordinary user's): later allocations would then fail.
+  Why it matters here: a first touch of a page costs 2 us typically but up to 4 ms now and
+  then on this VM (16 MB of /dev/shm touched page by page: p99.9 145 us, max 4.1 ms), and
+  `rig bench loop` at 1 kHz, 60 s, runs alternated: 124 and 144 missed deadlines before
+  (no lock, recorder not pinned), 43 and 44 with both, 30 with the lock alone; without the
+  lock alone 141 and 156 (but under another program's load: 85 and 106 of them in stalls of
+  the whole VM).
 - CPU idle latency (`cpu_latency_us` >= 0: PM QoS, `/dev/cpu_dma_latency` held open for the
   run; off by default): idle cores poll instead of halting. Measured no gain and a loss here:
   bare loop, 5-10 s runs alternated, wake-ups over 1 ms at 100 Hz 11 without / 20 with, at
@@ -86,8 +93,19 @@ def lock_memory() -> bool:
     mapped now and every page mapped later. Returns whether the memory is locked."""
     if not _memory_lock:
         libc = _libc()
-        _memory_lock.append(libc is not None and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0)
+        _memory_lock.append(libc is not None and _may_lock_unbounded()
+                            and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0)
     return _memory_lock[0]
+
+
+def _may_lock_unbounded() -> bool:
+    """Whether locking cannot run into RLIMIT_MEMLOCK later: with MCL_FUTURE every later
+    allocation counts against the limit and fails once it is reached, so under a finite limit
+    (an ordinary user's 8 MB) the memory is better not locked at all. Root is not limited."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    return soft == resource.RLIM_INFINITY or os.geteuid() == 0
 
 
 def memory_locked_kb() -> int:

@@ -165,13 +165,14 @@ class LagRatio:
 class DelayBuffer:
     """Scalar Dl(z): push x[n], get w0 x[n-d] + w1 x[n-d-1]. A ring buffer of plain floats."""
 
-    __slots__ = ("d", "w0", "w1", "buf", "i", "n")
+    __slots__ = ("d", "w0", "w1", "buf", "i", "n", "_next")
 
     def __init__(self, line: DelayLine):
         self.d, self.w0, self.w1 = line.d, line.w0, line.w1
         self.n = line.d + 2
         self.buf = [0.0] * self.n
         self.i = 0
+        self._next = [*range(1, self.n), 0]  # the ring's next index, looked up per step
 
     def reset(self, x: float = 0.0) -> None:
         self.buf = [x] * self.n
@@ -184,8 +185,7 @@ class DelayBuffer:
         # 0 <= d <= n - 2: i - d - 1 >= 1 - n, and a negative index is the same slot mod n
         j = i - self.d
         out = self.w0 * buf[j] + self.w1 * buf[j - 1]
-        i += 1
-        self.i = i if i < self.n else 0
+        self.i = self._next[i]
         return out
 
     def replace_last(self, x: float) -> float:

@@ -86,6 +86,7 @@ class Supervisor:
         self._pmax = [float(v) for v in safety.pump_max_v[:n_ao]]
         self._pmax0, self._pmax1 = (self._pmax + [0.0, 0.0])[:2]
         self._slew = safety.pump_slew_v_per_s * self.h  # V per period
+        self._limits = (self._pmax0, self._pmax1, self._slew, -self._slew)  # limit()'s bounds
         # fast path: the per-channel band that passes every range and level rule at once, and
         # the largest count step that passes the rate rule over one period
         self._fast = n_ai == 4 and n_ao == 2
@@ -125,6 +126,7 @@ class Supervisor:
         self._last_v = list(pumps_v) if pumps_v is not None else [0.0] * self.n_ao
         self._limiting = [0] * self.n_ao  # periods in the current limiting streak
         self._any_limiting = False
+        self._limit_fast = self._fast  # limit()'s fast path applies (no limiting streak)
         self._limit_rule = [0] * self.n_ao  # 1 voltage limit, 2 slew rate
         self._limit_event_t: dict[tuple[int, int], float] = {}
         self.limit_events_suppressed = 0
@@ -242,16 +244,17 @@ class Supervisor:
     def limit(self, volts, t_s: float):
         """The command (a sequence of volts, not changed) limited to [0, pump_max_v] and the
         slew rate: `volts` itself when nothing limits it, else a new list."""
-        if self._fast and not self._any_limiting:
+        if self._limit_fast:  # two pumps, no limiting streak going on
             v0, v1 = volts
             l0, l1 = self._last_v
-            s = self._slew
-            if (0.0 <= v0 <= self._pmax0 and 0.0 <= v1 <= self._pmax1 and -s <= v0 - l0 <= s
-                    and -s <= v1 - l1 <= s):
+            p0, p1, s, ms = self._limits
+            if (0.0 <= v0 <= p0 and 0.0 <= v1 <= p1 and ms <= v0 - l0 <= s
+                    and ms <= v1 - l1 <= s):
                 self._last_v = volts
                 return volts
         volts = self._limit_slow(volts, t_s)
         self._any_limiting = any(self._limiting)
+        self._limit_fast = self._fast and not self._any_limiting
         return volts
 
     def _limit_slow(self, volts, t_s: float) -> list[float]:

@@ -108,6 +108,13 @@ class RawReading:
     rtt_s: float = 0.0  # host round-trip time of the exchange
 
 
+# A wait that returns this much after its deadline means the host did not run the driver (a
+# VM stall, a higher-priority task; wake-ups are normally tens of microseconds late). The
+# device's answer goes through the same host, so the backends give it one fresh window and
+# count the stall (LinkStats.host_stalls) instead of calling it a timeout.
+HOST_STALL_S = 0.002
+
+
 @dataclass
 class LinkStats:
     """Counters every backend keeps. Nothing is hidden: every anomaly increments one."""
@@ -125,6 +132,7 @@ class LinkStats:
     bus_errors: int = 0
     heartbeat_losses: int = 0
     protocol_errors: int = 0  # answers that framed and passed CRC but broke the spec
+    host_stalls: int = 0  # waits this host overran (it did not run the driver): fresh windows
 
     def as_dict(self) -> dict:
         return asdict(self)

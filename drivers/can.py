@@ -15,7 +15,10 @@ returns is always an intact, matching pair: a corrupted one is never handed out.
 Timeouts come from the period: the exchange has the period (`timeout_s` overrides), the first
 attempt half of it, the retry what is left. On a real bus an attempt needs at least the wire
 time of three frames; a period shorter than that is reported (event) and the exchange gets
-the wire time.
+the wire time. At an attempt's deadline the frames already queued are still taken; an
+attempt whose wait the host overran by more than drivers.base.HOST_STALL_S (the host did not
+run the driver, nor the path to the node) gets one fresh window, counted in
+`stats.host_stalls` and reported as a `host_stall` event, never as a timeout.
 
 Heartbeat supervision happens at each call (the loop calls every period): the node is lost
 after `heartbeat_timeout_s` without HEARTBEAT (counted, event, LinkLost). Exchanges that fail
@@ -46,6 +49,7 @@ import can
 from drivers import can_codec as codec
 from drivers.base import (
     DAQ,
+    HOST_STALL_S,
     DAQError,
     DeviceInfo,
     DeviceSilent,
@@ -308,19 +312,35 @@ class CanDAQ(DAQ):
         levels: bytes | None = None
         ids = self.ids
         bus = self._bus
+        stalled = last_look = False
         while True:
-            left = end - time.monotonic()
+            now = time.monotonic()
+            left = end - now
             if left <= 0:
-                self.stats.timeouts += 1
-                self._event("timeout", f"no answer to seq {seq} within "
-                            f"{(end - t_send) * 1e3:.1f} ms", seq=seq)
-                raise _Fail("timeout")
+                if not stalled and -left > HOST_STALL_S:
+                    # This process ran again well after its deadline: the host stopped it
+                    # (a VM stall, a higher-priority task), and the device's answer goes
+                    # through the same host. One fresh window, counted and reported.
+                    stalled = True
+                    self.stats.host_stalls += 1
+                    self._event("host_stall", f"seq {seq}: this host ran the driver "
+                                f"{-left * 1e3:.1f} ms after its deadline; the device gets a "
+                                "fresh window", seq=seq, late_ms=-left * 1e3)
+                    end = now + (end - t_send)
+                    continue
+                # past the deadline: take the frames already queued, without waiting
+                last_look, left = True, 0.0
             try:
                 msg = bus.recv(timeout=left)
             except can.CanError as e:
                 self._bus_error(f"receive failed: {e}")
                 raise _Fail("bus") from e
             if msg is None:
+                if last_look:
+                    self.stats.timeouts += 1
+                    self._event("timeout", f"no answer to seq {seq} within "
+                                f"{(end - t_send) * 1e3:.1f} ms", seq=seq)
+                    raise _Fail("timeout")
                 continue
             self.stats.frames_rx += 1
             if msg.is_error_frame:

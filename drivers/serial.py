@@ -8,7 +8,11 @@ What the driver guarantees:
 - An EXCHANGE attempt waits at most `request_timeout_s`: the bytes of request and answer on
   the wire at the configured baud plus `latency_s`, capped at half the period so that the
   one allowed retry still fits in the period. `exchange()` therefore returns or raises
-  within `exchange_timeout_s` <= the period.
+  within `exchange_timeout_s` <= the period, unless the host itself stops the driver: an
+  answer already in the OS buffer at the deadline is taken, and a wait the host overran by
+  more than 2 ms (a VM stall: neither the driver nor the path to the device ran) gives the
+  device one fresh window, counted in `stats.host_stalls` and reported as a `host_stall`
+  event.
 - Anomalies are counted in `self.stats` and each one is also a `LinkEvent` (poll_events()).
 - On open: HELLO (protocol 1, 4 inputs, 2 outputs), READ_STATUS, SET_WATCHDOG from the
   config.
@@ -47,6 +51,7 @@ import serial as pyserial
 from drivers import serial_codec as sc
 from drivers.base import (
     DAQ,
+    HOST_STALL_S,
     DAQError,
     DeviceFault,
     DeviceInfo,
@@ -499,9 +504,23 @@ class SerialDAQ(DAQ):
             raise self._link_lost(e) from None
         st.frames_tx += 1
         want = ftype | sc.ANSWER
+        stalled = False
         try:
             while True:
-                remaining = deadline - time.monotonic()
+                now = time.monotonic()
+                remaining = deadline - now
+                if remaining <= 0 and not stalled and -remaining > HOST_STALL_S:
+                    # This process ran again well after its deadline: the host stopped it (a
+                    # VM stall, a higher-priority task), and a simulated or USB device's
+                    # answer goes through the same host. The window was not the device's to
+                    # use: one fresh window from now, counted and reported, never hidden.
+                    stalled = True
+                    st.host_stalls += 1
+                    self._event("host_stall", f"{name}: this host ran the driver "
+                                f"{-remaining * 1e3:.1f} ms after its deadline; the device "
+                                f"gets a fresh {timeout_s * 1e3:.1f} ms", late_ms=-remaining * 1e3)
+                    deadline = now + timeout_s
+                    remaining = timeout_s
                 if remaining <= 0:
                     # Past the deadline, but this process may have been descheduled while
                     # the answer arrived in time: take what the OS already holds before

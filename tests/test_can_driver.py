@@ -96,6 +96,40 @@ def test_late_answers_are_discarded_as_stale(rig):
     assert daq.stats.stale_frames == 2  # and their LEVELS
 
 
+class _DescheduledAfterSend:
+    """The real python-can bus, but the OS takes the driver's CPU away for `stall_s` right
+    after each send (what a host stall or a higher-priority task does to a real driver)."""
+
+    def __init__(self, bus, stall_s: float):
+        self._bus, self._stall_s = bus, stall_s
+
+    def send(self, msg, timeout=None):
+        self._bus.send(msg, timeout=timeout)
+        time.sleep(self._stall_s)
+
+    def __getattr__(self, name):
+        return getattr(self._bus, name)
+
+
+def test_a_wait_the_host_overran_gives_the_node_a_fresh_window(rig):
+    """The host stops the driver for 40 ms after PUMP_CMD (longer than the 25 ms attempt) and
+    the node answers 45 ms after it: a host stall, counted and reported, with one fresh
+    window, not a timeout. An answer already queued at the deadline is taken, too."""
+    board, node, daq, _ = rig
+    real = daq._bus
+    daq._bus = _DescheduledAfterSend(real, 0.04)
+    board.faults.late_s = 0.045
+    check_reading(daq.exchange((5, 6)), 0, (5, 6))
+    assert daq.stats.host_stalls == 1 and daq.stats.timeouts == 0
+    ev = [e for e in daq.poll_events() if e.kind == "host_stall"]
+    assert len(ev) == 1 and ev[0].data["late_ms"] > 2.0
+    board.faults.late_s = 0.0  # the answer is queued long before the driver looks again
+    for v in range(3):
+        check_reading(daq.exchange((7 + v, 8)), 0, (7 + v, 8))
+    assert daq.stats.timeouts == 0 and daq.stats.retries == 0
+    daq._bus = real
+
+
 def test_every_status_flag(rig):
     board, node, daq, _ = rig
     r = daq.exchange((500, 600))

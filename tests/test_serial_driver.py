@@ -370,6 +370,29 @@ def test_an_answer_that_came_in_time_while_the_driver_was_descheduled_is_no_time
     assert daq.stats.timeouts == 0 and daq.stats.retries == 0
     assert dev.stats.requests == dev.stats.answers
 
+
+def test_a_wait_the_host_overran_gives_the_device_a_fresh_window(daq, dev, board):
+    """The host stops the driver for 40 ms right after a request, and the device (the same
+    host) answers only 45 ms after it: not a timeout but a host stall, counted and reported,
+    with one fresh window. Without the stall a late answer is a timeout (the window was the
+    device's)."""
+    assert daq.request_timeout_s < 0.04
+    real = daq._ser
+    board.faults.late_s = 0.045
+    daq._ser = _DescheduledAfterWrite(real, 0.04)
+    r = daq.exchange((300, 400))
+    assert r.ao_applied == (300, 400)
+    assert daq.stats.host_stalls == 1 and daq.stats.timeouts == 0
+    ev = [e for e in daq.poll_events() if e.kind == "host_stall"]
+    assert len(ev) == 1 and ev[0].data["late_ms"] > 2.0
+    daq._ser = real  # no stall: a late answer (past both attempts' windows) times out
+    board.faults.late_s = 0.1
+    with pytest.raises(DeviceSilent):
+        daq.exchange((300, 400))
+    assert daq.stats.timeouts >= 1 and daq.stats.host_stalls == 1
+    board.faults.late_s = 0.0
+    time.sleep(0.25)  # the device's late answers go by
+
 # ---------------------------------------------------------------------------------------------
 # The Done-when properties
 

@@ -92,7 +92,8 @@ def _realtime_line(r: dict) -> str:
     return (f"  {r['transport']:8s} {r['rate_hz']:g} Hz for {r['elapsed_s']:.1f} s "
             f"({r['device']}): {r['exchanges']} exchanges, {r['failed']} failed; timeouts "
             f"{lk['timeouts']}, retries {lk['retries']}, crc errors {lk['crc_errors']}, unpaired "
-            f"{lk['unpaired']}, bus errors {lk['bus_errors']}; rtt p50 {r['rtt_p50_ms']:.3f} ms "
+            f"{lk['unpaired']}, bus errors {lk['bus_errors']}, host stalls {lk['host_stalls']}; "
+            f"rtt p50 {r['rtt_p50_ms']:.3f} ms "
             f"p99 {r['rtt_p99_ms']:.3f} ms max {r['rtt_max_ms']:.3f} ms; watchdog tripped "
             f"{'yes' if r['watchdog_tripped'] else 'no'}; device SCHED_FIFO "
             f"{r['device_fifo_priority'] or 'refused'}; load average {r['load_average'][0]:.2f}")

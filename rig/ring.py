@@ -99,15 +99,21 @@ class SampleRing:
         self._r_seen = 0  # last read count seen: look at shared memory only when it seems full
         self._dropped = 0
 
+    def _full(self, w: int) -> bool:
+        """The ring seemed full at write count w: read the reader's count again; still full:
+        the row is dropped and counted. (The seeming-full test stays inline in the pushes.)"""
+        self._r_seen = _U64.unpack_from(self._buf, _R)[0]
+        if w - self._r_seen < self.capacity:
+            return False
+        self._dropped += 1
+        self._pack_u64(self._buf, _DROPPED, self._dropped)
+        return True
+
     def push(self, row: list[float]) -> bool:
         """Copy one row into the ring; False (and counted) when the ring is full."""
         w = self._w
-        if w - self._r_seen >= self.capacity:
-            self._r_seen = _U64.unpack_from(self._buf, _R)[0]
-            if w - self._r_seen >= self.capacity:
-                self._dropped += 1
-                self._pack_u64(self._buf, _DROPPED, self._dropped)
-                return False
+        if w - self._r_seen >= self.capacity and self._full(w):
+            return False
         self._pack_row(self._buf, HEADER + (w & self._mask) * self.slot_bytes, *row)
         self._w = w = w + 1
         self._wcount[0] = w
@@ -116,12 +122,8 @@ class SampleRing:
     def push_packed(self, row: bytes) -> bool:
         """push() for a row already packed with `row_struct` (exactly one slot's bytes)."""
         w = self._w
-        if w - self._r_seen >= self.capacity:
-            self._r_seen = _U64.unpack_from(self._buf, _R)[0]
-            if w - self._r_seen >= self.capacity:
-                self._dropped += 1
-                self._pack_u64(self._buf, _DROPPED, self._dropped)
-                return False
+        if w - self._r_seen >= self.capacity and self._full(w):
+            return False
         o = HEADER + (w & self._mask) * self.slot_bytes
         self._buf[o:o + self._row_bytes] = row  # the slot first, then the counter
         self._w = w = w + 1

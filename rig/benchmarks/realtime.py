@@ -18,6 +18,8 @@ import subprocess
 import sys
 import time
 
+from rig.rt import RealtimeSettings
+
 DEVICE_PRIORITY = 50  # below the host loop's (rig.rt's default 80; 60 here): a board does not
 HOST_PRIORITY = 60    # preempt the host, it only must not wait behind the host's other work
 
@@ -49,16 +51,11 @@ def device_priority():
     """SCHED_FIFO DEVICE_PRIORITY for the calling thread while the block runs, so that the
     threads a simulated device starts inside it inherit it (for a device in this process).
     Yields the priority granted, or None."""
+    rt = RealtimeSettings(priority=DEVICE_PRIORITY, cpu=-2, lock_memory=False)
     try:
-        old = os.sched_getscheduler(0), os.sched_getparam(0)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(DEVICE_PRIORITY))
-    except (OSError, AttributeError):
-        yield None
-        return
-    try:
-        yield DEVICE_PRIORITY
+        yield rt.apply()["fifo_priority"]
     finally:
-        os.sched_setscheduler(0, *old)
+        rt.restore()
 
 
 def host_realtime(stack: contextlib.ExitStack) -> None:
@@ -67,10 +64,9 @@ def host_realtime(stack: contextlib.ExitStack) -> None:
     gc.collect()
     gc.disable()
     stack.callback(gc.enable)
-    with contextlib.suppress(OSError, AttributeError):
-        old = os.sched_getscheduler(0), os.sched_getparam(0)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HOST_PRIORITY))
-        stack.callback(os.sched_setscheduler, 0, *old)
+    rt = RealtimeSettings(priority=HOST_PRIORITY, cpu=-2, lock_memory=False)
+    rt.apply()
+    stack.callback(rt.restore)
 
 
 def paced_exchanges(daq, rate_hz: float, seconds: float, ao: tuple[int, int]) -> dict:

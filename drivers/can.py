@@ -323,6 +323,7 @@ class CanDAQ(DAQ):
                     # through the same host. One fresh window, counted and reported.
                     stalled = True
                     self.stats.host_stalls += 1
+                    self.stats.host_stall_s += -left
                     self._event("host_stall", f"seq {seq}: this host ran the driver "
                                 f"{-left * 1e3:.1f} ms after its deadline; the device gets a "
                                 "fresh window", seq=seq, late_ms=-left * 1e3)

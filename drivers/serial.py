@@ -516,6 +516,7 @@ class SerialDAQ(DAQ):
                     # use: one fresh window from now, counted and reported, never hidden.
                     stalled = True
                     st.host_stalls += 1
+                    st.host_stall_s += -remaining
                     self._event("host_stall", f"{name}: this host ran the driver "
                                 f"{-remaining * 1e3:.1f} ms after its deadline; the device "
                                 f"gets a fresh {timeout_s * 1e3:.1f} ms", late_ms=-remaining * 1e3)

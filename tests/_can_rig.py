@@ -58,18 +58,20 @@ def check_reading(r: RawReading, t0_steps: int, ao: tuple[int, int]) -> int:
 
 def exchange_through_faults(daq, n: int) -> tuple[int, int, float]:
     """n exchanges with changing commands, each answer checked exactly (check_reading) and
-    in order; returns (answered, failed with DeviceSilent, longest exchange in s)."""
-    import time
+    in order; returns (answered, failed with DeviceSilent, longest exchange in s, net of
+    host stalls: _exchange_clock)."""
+    from _exchange_clock import ExchangeClock
 
     from drivers.base import DeviceSilent
 
     good = failed = 0
-    longest, last_step = 0.0, 0
+    last_step = 0
+    clock = ExchangeClock(daq)
     for i in range(n):
         ao = (100 + i % 50, 200)
-        t = time.perf_counter()
         try:
-            r = daq.exchange(ao)
+            with clock:
+                r = daq.exchange(ao)
         except DeviceSilent:
             failed += 1
         else:
@@ -77,5 +79,4 @@ def exchange_through_faults(daq, n: int) -> tuple[int, int, float]:
             assert step > last_step
             last_step = step
             good += 1
-        longest = max(longest, time.perf_counter() - t)
-    return good, failed, longest
+    return good, failed, clock.longest

@@ -11,6 +11,7 @@ import time
 import can
 import pytest
 from _can_rig import channel_name, check_reading, exchange_through_faults, make_board
+from _exchange_clock import ExchangeClock
 
 from drivers import can_codec as codec
 from drivers.base import DeviceSilent, LinkLost, PortAbsent, Status
@@ -123,6 +124,7 @@ def test_a_wait_the_host_overran_gives_the_node_a_fresh_window(rig):
     assert daq.stats.host_stalls == 1 and daq.stats.timeouts == 0
     ev = [e for e in daq.poll_events() if e.kind == "host_stall"]
     assert len(ev) == 1 and ev[0].data["late_ms"] > 2.0
+    assert daq.stats.host_stall_s == pytest.approx(ev[0].data["late_ms"] / 1e3)
     board.faults.late_s = 0.0  # the answer is queued long before the driver looks again
     for v in range(3):
         check_reading(daq.exchange((7 + v, 8)), 0, (7 + v, 8))
@@ -279,13 +281,15 @@ def _unplug_cycle(daq: CanDAQ, board, node, seconds: float) -> dict:
     node.unplug()
     t_unplug = time.monotonic()
     first_error = None
+    clock = ExchangeClock(daq)
     while time.monotonic() - t_unplug < seconds:
         t = time.monotonic()
         try:
-            daq.exchange(ao)
+            with clock:
+                daq.exchange(ao)
         except (DeviceSilent, LinkLost) as e:
             first_error = first_error or (t - t_unplug, type(e))
-        assert time.monotonic() - t < daq.exchange_timeout_s + 0.02
+        assert clock.last < daq.exchange_timeout_s + 0.02
         time.sleep(0.02)
     applied_while_out = list(board.applied)
     wdt_delay = node.wdt_trips_at[-1] - node.last_command_at if node.wdt_trips_at else None

@@ -10,6 +10,7 @@ import threading
 import time
 
 import pytest
+from _exchange_clock import ExchangeClock
 
 from drivers import serial_codec as sc
 from drivers.base import (
@@ -385,6 +386,7 @@ def test_a_wait_the_host_overran_gives_the_device_a_fresh_window(daq, dev, board
     assert daq.stats.host_stalls == 1 and daq.stats.timeouts == 0
     ev = [e for e in daq.poll_events() if e.kind == "host_stall"]
     assert len(ev) == 1 and ev[0].data["late_ms"] > 2.0
+    assert daq.stats.host_stall_s == pytest.approx(ev[0].data["late_ms"] / 1e3)
     daq._ser = real  # no stall: a late answer (past both attempts' windows) times out
     board.faults.late_s = 0.1
     with pytest.raises(DeviceSilent):
@@ -407,19 +409,19 @@ def test_corrupted_bytes_and_dropped_answers_never_reach_the_caller(board, tmp_p
                       request_error_rate=0.01, priority=50) as dev, \
             SerialDAQ(port=dev.port, period_s=0.1, latency_s=0.01) as daq, fifo(40), \
             no_gc_pauses():
-        n, ok, failed_calls, worst = 2000, 0, 0, 0.0
+        n, ok, failed_calls = 2000, 0, 0
         readings = []
+        clock = ExchangeClock(daq)
         for i in range(n):
             ao = (i * 37 % 300, 500 + i * 101 % 200)  # varied, about the operating point
-            t0 = time.monotonic()
             try:
-                r = daq.exchange(ao)
+                with clock:
+                    r = daq.exchange(ao)
                 readings.append((r, ao, daq.last_answer.t_us))
                 ok += 1
             except (DeviceSilent, ProtocolError) as e:
                 assert not isinstance(e, DeviceNack) or e.code == 1
                 failed_calls += 1
-            worst = max(worst, time.monotonic() - t0)
         record = by_t(dev.record)
         # every reading is one the board produced (keyed by its unique lock-step device time),
         # with the outputs that were asked
@@ -436,7 +438,7 @@ def test_corrupted_bytes_and_dropped_answers_never_reach_the_caller(board, tmp_p
         assert s.timeouts + s.crc_errors + s.nacks + s.protocol_errors >= failed_attempts
         assert s.timeouts >= dev.stats.answers_dropped
         assert s.crc_errors > 0 and s.nacks > 0 and s.garbage_bytes > 0
-        assert worst <= daq.exchange_timeout_s + SCHED_ALLOWANCE_S
+        assert clock.longest <= daq.exchange_timeout_s + SCHED_ALLOWANCE_S
         # about 30 % of attempts are spoiled at these rates; the one retry rescues most of them
         assert ok + failed_calls == n and failed_calls < s.retries / 2
         kinds = {e.kind for e in daq.poll_events()}

@@ -10,6 +10,7 @@ import can
 import pytest
 import serial
 from _can_rig import channel_name, check_reading, exchange_through_faults, make_board
+from _exchange_clock import ExchangeClock
 
 from drivers import can_codec as codec
 from drivers.base import DeviceSilent, LinkLost, Status
@@ -167,13 +168,15 @@ def test_unplug_2_s_over_slcan(slcan_rig):
     node.unplug()  # the node leaves the bus; the USB adapter stays
     t0 = time.monotonic()
     errors = []
+    clock = ExchangeClock(daq)
     while time.monotonic() - t0 < 2.0:
         t = time.monotonic()
         try:
-            daq.exchange(ao)
+            with clock:
+                daq.exchange(ao)
         except (DeviceSilent, LinkLost) as e:
             errors.append((t - t0, type(e)))
-        assert time.monotonic() - t < daq.exchange_timeout_s + 0.02
+        assert clock.last < daq.exchange_timeout_s + 0.02
         time.sleep(0.02)
     assert errors[0][0] < 0.03 and errors[0][1] is DeviceSilent
     assert LinkLost in {k for _, k in errors}
@@ -263,12 +266,12 @@ def test_usb_adapter_unplugged_and_replugged(tmp_path):
             check_reading(daq.exchange((10, 20)), 0, (10, 20))
             first.stop()
             kinds = []
+            clock = ExchangeClock(daq)
             for _ in range(5):
-                t = time.monotonic()
-                with pytest.raises((DeviceSilent, LinkLost)) as e:
+                with pytest.raises((DeviceSilent, LinkLost)) as e, clock:
                     daq.exchange((10, 20))
                 kinds.append(e.type)
-                assert time.monotonic() - t < daq.exchange_timeout_s + 0.02
+                assert clock.last < daq.exchange_timeout_s + 0.02
             assert kinds[0] is DeviceSilent and kinds[-1] is LinkLost
             assert daq.stats.bus_errors >= 3
             second = SlcanAdapter(ch).start()

@@ -464,19 +464,17 @@ def test_unplug_for_2s_watchdog_zeroes_pumps_and_driver_reconnects(tmp_path):
             daq.exchange((800, 1600))
         assert time.monotonic() - t0 < daq.request_timeout_s  # reported at once, no timeout
         assert [e.kind for e in daq.poll_events()] == ["link_lost"]
-        worst, zeroed_at = 0.0, None
+        zeroed_at, clock = None, ExchangeClock(daq)
         while time.monotonic() - t_unplug < 2.0:
-            t0 = time.monotonic()
-            with pytest.raises(LinkLost):
+            with pytest.raises(LinkLost), clock:
                 daq.exchange((800, 1600))
-            worst = max(worst, time.monotonic() - t0)
             if zeroed_at is None and board.applied == [0, 0]:
                 zeroed_at = time.monotonic() - t_unplug
             time.sleep(0.02)
         # the device's own watchdog stopped the pumps while the host could not reach it
         assert zeroed_at is not None and 0.15 < zeroed_at < 0.2 + 0.1
         assert board.latched & Status.WDT_TRIPPED
-        assert worst < daq.request_timeout_s + SCHED_ALLOWANCE_S
+        assert clock.longest < daq.request_timeout_s + SCHED_ALLOWANCE_S
         dev.replug()
         t_replug = time.monotonic()
         while True:
@@ -504,11 +502,10 @@ def test_a_silent_port_at_the_path_costs_one_timeout_per_reconnect_attempt(board
         try:
             time.sleep(0.06)  # the first back-off
             with fifo(40), no_gc_pauses():  # as the loop runs: a busy host adds nothing
-                t0 = time.monotonic()
-                with pytest.raises(LinkLost, match="reconnect attempt 1 failed"):
+                clock = ExchangeClock(d)
+                with pytest.raises(LinkLost, match="reconnect attempt 1 failed"), clock:
                     d.exchange((100, 200))
-                took = time.monotonic() - t0
-            assert took < d.request_timeout_s + SCHED_ALLOWANCE_S
+            assert clock.last < d.request_timeout_s + SCHED_ALLOWANCE_S
             assert "reconnect_failed" in [e.kind for e in d.poll_events()]
         finally:
             os.unlink(dev.port)

@@ -553,3 +553,6 @@ def test_100hz_for_60s_in_real_time(tmp_path):
     assert dv["wdt_trips"] == 0 and not dv["status"] & Status.WDT_TRIPPED, r
     assert r["failed"] <= lk["timeouts"]  # a failed exchange is a timed-out one, nothing else
     assert r["device_clock_s"] == pytest.approx(r["elapsed_s"] - 0.01, abs=0.1)
+    # the device shared the host side's core (rig.benchmarks.realtime), where allowed
+    assert r["device_core"] == "shared"
+    assert r["device_cpu"] is None or r["device_cpu"] == r["host_cpu"], r

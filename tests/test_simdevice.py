@@ -152,6 +152,27 @@ def test_serial_device_priority_reaches_its_threads(tmp_path):
     assert rc == 0
 
 
+def test_serial_device_cpu_pins_its_threads(tmp_path):
+    """--cpu -1: every thread of the device is allowed on the last core only (where the OS
+    refuses pinning, the JSON line says so with cpu null)."""
+    last = max(os.sched_getaffinity(0))
+    with simdevice(tmp_path, "serial", "--cpu", "-1") as (proc, info):
+        tids = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
+        if info["cpu"] is None:
+            assert any(len(os.sched_getaffinity(t)) > 1 for t in tids)
+        else:
+            assert info["cpu"] == last and info["fifo_priority"] is None
+            assert len(tids) >= 3  # main, the serve and the watchdog-poll threads
+            assert all(os.sched_getaffinity(t) == {last} for t in tids)
+        rc, _ = stop(proc)
+    assert rc == 0
+    res = subprocess.run([sys.executable, "-m", "rig.cli", "simdevice", "serial", "--cpu",
+                          "-3"], cwd=tmp_path, capture_output=True, text=True, timeout=30)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [
+        "rig simdevice: error: --cpu must be a core number or -1 (the last core), got -3"]
+
+
 def test_check_against_a_can_node_on_the_virtual_bus(capsys, tmp_path):
     # python-can's virtual bus lives in one process: the node runs here, as `rig simdevice can`
     # builds it, and rig check connects through the real CAN driver

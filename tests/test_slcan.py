@@ -312,3 +312,6 @@ def test_100hz_in_real_time(transport):
     assert r["failed"] <= lk["timeouts"]
     # the STATUS frame's 10 ms ticks: the device clock spans the run
     assert r["device_clock_s"] == pytest.approx(r["elapsed_s"] - 0.01, abs=0.1)
+    # the device shared the host side's core (rig.benchmarks.realtime), where allowed
+    assert r["device_core"] == "shared"
+    assert r["device_cpu"] is None or r["device_cpu"] == r["host_cpu"], r

@@ -37,12 +37,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=0.0, metavar="HZ",
                    help="real-time run at this rate against a free-running node "
                    "(default: lock-step)")
+    from rig.benchmarks.realtime import add_device_core_option
+
+    add_device_core_option(p)
 
 
-def realtime_run(transport: str, rate_hz: float, seconds: float) -> dict:
+def realtime_run(transport: str, rate_hz: float, seconds: float,
+                 device_core: str = "shared") -> dict:
     """PUMP_CMD at rate_hz, paced by the wall clock, for `seconds`, against a free-running
     TankDAQ-C: over slcan, `rig simdevice can --slcan` in a subprocess; over the virtual bus,
-    a node in this process. Returns the link's figures (tests use it too)."""
+    a node in this process; on the host side's core unless device_core="free"
+    (rig.benchmarks.realtime). Returns the link's figures (tests use it too)."""
     import contextlib
     import time
 
@@ -58,7 +63,8 @@ def realtime_run(transport: str, rate_hz: float, seconds: float) -> dict:
     period = 1.0 / rate_hz
     with contextlib.ExitStack() as stack:
         if transport == "slcan":
-            started = start_simdevice(stack, ["can", "--slcan", "--period", str(period)])
+            started = start_simdevice(stack, ["can", "--slcan", "--period", str(period)],
+                                      device_core)
             daq = CanDAQ(interface="slcan", channel=started["channel"], node=started["node"],
                          period_s=period, bus_kwargs={"sleep_after_open": 0})
             where = "rig simdevice can --slcan, own process"
@@ -68,14 +74,13 @@ def realtime_run(transport: str, rate_hz: float, seconds: float) -> dict:
             from sim.tanks import CoupledTanks
 
             channel = f"bench-can-rt-{time.monotonic_ns()}"
-            with device_priority() as prio:  # the node's threads inherit it
+            with device_priority(device_core) as started:  # the node's threads inherit it
                 node = CanNode(TankDAQBoard(CoupledTanks.at_steady_state((0.0, 1.75))),
                                channel=channel).start()
             stack.callback(node.stop)
-            started = {"fifo_priority": prio}
             daq = CanDAQ(channel=channel, period_s=period)
             where = "node in this process"
-        host_realtime(stack)
+        host = host_realtime(stack, device_core)
         stack.enter_context(daq)
         r = paced_exchanges(daq, rate_hz, seconds, (1000, 1900))
         last = daq.exchange((0, 0))
@@ -84,10 +89,13 @@ def realtime_run(transport: str, rate_hz: float, seconds: float) -> dict:
     r["watchdog_tripped"] = bool(last.status & Status.WDT_TRIPPED)
     r["status"] = last.status
     r["device_fifo_priority"] = started.get("fifo_priority")
+    r["device_core"], r["device_cpu"], r["host_cpu"] = device_core, started.get("cpu"), host["cpu"]
     return r
 
 
 def _realtime_line(r: dict) -> str:
+    from rig.benchmarks.realtime import placement
+
     lk = r["link"]
     return (f"  {r['transport']:8s} {r['rate_hz']:g} Hz for {r['elapsed_s']:.1f} s "
             f"({r['device']}): {r['exchanges']} exchanges, {r['failed']} failed; timeouts "
@@ -95,8 +103,8 @@ def _realtime_line(r: dict) -> str:
             f"{lk['unpaired']}, bus errors {lk['bus_errors']}, host stalls {lk['host_stalls']}; "
             f"rtt p50 {r['rtt_p50_ms']:.3f} ms "
             f"p99 {r['rtt_p99_ms']:.3f} ms max {r['rtt_max_ms']:.3f} ms; watchdog tripped "
-            f"{'yes' if r['watchdog_tripped'] else 'no'}; device SCHED_FIFO "
-            f"{r['device_fifo_priority'] or 'refused'}; load average {r['load_average'][0]:.2f}")
+            f"{'yes' if r['watchdog_tripped'] else 'no'}; {placement(r)}; load average "
+            f"{r['load_average'][0]:.2f}")
 
 
 def _codec_figures(n: int) -> dict:
@@ -210,7 +218,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
         raise RigError(f"--transports: unknown {', '.join(sorted(unknown))}; "
                        "choose from virtual, slcan")
     if args.rate > 0:
-        rt = {t: realtime_run(t, args.rate, args.seconds) for t in transports}
+        rt = {t: realtime_run(t, args.rate, args.seconds, args.device_core)
+              for t in transports}
         return ({"realtime": rt}, "CAN in real time, paced by the wall clock\n"
                 + "\n".join(_realtime_line(r) for r in rt.values()))
     result: dict = {"transports": {}}

@@ -4,6 +4,19 @@ Shared by `rig bench serial --rate` and `rig bench can --rate` (and their tests)
 is `rig simdevice ...` in a subprocess, free-running on the wall clock and SCHED_FIFO when the
 OS allows it, as a board on its own CPU; the host side exchanges once per period on absolute
 deadlines, SCHED_FIFO too, with the cyclic GC held off, as the control loop does.
+
+Where the device runs (`device_core`):
+
+- "shared" (the default): pinned to the host side's core, the last one, where a control loop
+  pins itself. A real board answers on its own CPU, which this VM's host never stops. A
+  simulated board on the other virtual CPU loses time whenever the host stops that CPU alone
+  while the driver is on time: its answer comes late and the driver counts a timeout (measured
+  at 100 Hz for 60 s, three runs each: 2, 1 and 1 timeouts, every one a late answer, against
+  0, 0 and 0 shared). On the driver's own core a stall of the device is a stall of the driver
+  too, which the driver sees and gives a fresh window (drivers.base.HOST_STALL_S), as it would
+  with a real board that never stopped. The pty's kernel work still runs where the kernel puts
+  it.
+- "free": neither side pinned, for comparison.
 """
 
 from __future__ import annotations
@@ -24,11 +37,45 @@ DEVICE_PRIORITY = 50  # below the host loop's (rig.rt's default 80; 60 here): a 
 HOST_PRIORITY = 60    # preempt the host, it only must not wait behind the host's other work
 
 
-def start_simdevice(stack: contextlib.ExitStack, argv: list[str]) -> dict:
-    """Start `rig simdevice ARGV --json --priority 50`; return its JSON line (port, node ...).
-    The device is stopped (SIGTERM, then SIGKILL) when `stack` closes."""
+DEVICE_CORES = ("shared", "free")
+SHARED_CPU = -1  # rig.rt: the last allowed core
+
+
+def add_device_core_option(p) -> None:
+    """`--device-core shared|free` for the --rate runs of `rig bench serial|can`."""
+    p.add_argument("--device-core", choices=DEVICE_CORES, default="shared",
+                   help="with --rate: where the simulated device runs. shared (default): on "
+                   "the host side's core, so that this VM's stalls of that core stop both sides "
+                   "at once, which the driver sees and absorbs as it would with a real board on "
+                   "its own CPU; free: neither side pinned (the device's own stalls then show "
+                   "as late answers)")
+
+
+def placement(r: dict) -> str:
+    """How a run's two sides were placed, for its text line."""
+    if r["device_core"] == "shared":
+        where = (f"device and host on core {r['host_cpu']}"
+                 if r["device_cpu"] is not None and r["device_cpu"] == r["host_cpu"]
+                 else "device and host on one core: pinning refused")
+    else:
+        where = "device and host not pinned"
+    return f"{where}; device SCHED_FIFO {r['device_fifo_priority'] or 'refused'}"
+
+
+def _cpu(device_core: str) -> int:
+    if device_core not in DEVICE_CORES:
+        raise ValueError(f"device_core must be one of {DEVICE_CORES}, got {device_core!r}")
+    return SHARED_CPU if device_core == "shared" else -2  # (< -1: not pinned)
+
+
+def start_simdevice(stack: contextlib.ExitStack, argv: list[str], device_core: str = "shared"
+                    ) -> dict:
+    """Start `rig simdevice ARGV --json --priority 50` (with `--cpu -1` when the device
+    shares the host's core); return its JSON line (port, node, fifo_priority, cpu ...). The
+    device is stopped (SIGTERM, then SIGKILL) when `stack` closes."""
+    pin = ["--cpu", str(SHARED_CPU)] if _cpu(device_core) == SHARED_CPU else []
     proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "simdevice", *argv, "--json",
-                             "--priority", str(DEVICE_PRIORITY)],
+                             "--priority", str(DEVICE_PRIORITY), *pin],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
 
     def stop() -> None:
@@ -47,26 +94,28 @@ def start_simdevice(stack: contextlib.ExitStack, argv: list[str]) -> dict:
 
 
 @contextlib.contextmanager
-def device_priority():
-    """SCHED_FIFO DEVICE_PRIORITY for the calling thread while the block runs, so that the
-    threads a simulated device starts inside it inherit it (for a device in this process).
-    Yields the priority granted, or None."""
-    rt = RealtimeSettings(priority=DEVICE_PRIORITY, cpu=-2, lock_memory=False)
+def device_priority(device_core: str = "shared"):
+    """SCHED_FIFO DEVICE_PRIORITY (and the shared core) for the calling thread while the
+    block runs, so that the threads a simulated device starts inside it inherit them (for a
+    device in this process). Yields what was granted: {"fifo_priority", "cpu", ...}."""
+    rt = RealtimeSettings(priority=DEVICE_PRIORITY, cpu=_cpu(device_core), lock_memory=False)
     try:
-        yield rt.apply()["fifo_priority"]
+        yield rt.apply()
     finally:
         rt.restore()
 
 
-def host_realtime(stack: contextlib.ExitStack) -> None:
-    """The calling thread SCHED_FIFO (when allowed) and the cyclic GC off until `stack` closes.
-    Call it before the DAQ arms its watchdog: the full collection here can take a while."""
+def host_realtime(stack: contextlib.ExitStack, device_core: str = "shared") -> dict:
+    """The calling thread SCHED_FIFO (when allowed), on the shared core when the device is
+    there too, and the cyclic GC off until `stack` closes; returns what was granted. Call it
+    before the DAQ arms its watchdog: the full collection here can take a while."""
     gc.collect()
     gc.disable()
     stack.callback(gc.enable)
-    rt = RealtimeSettings(priority=HOST_PRIORITY, cpu=-2, lock_memory=False)
-    rt.apply()
+    rt = RealtimeSettings(priority=HOST_PRIORITY, cpu=_cpu(device_core), lock_memory=False)
+    granted = rt.apply()
     stack.callback(rt.restore)
+    return granted
 
 
 def paced_exchanges(daq, rate_hz: float, seconds: float, ao: tuple[int, int]) -> dict:

@@ -28,13 +28,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="lock-step period of the plant, s (default 0.01)")
     p.add_argument("--rate", type=float, default=0.0, metavar="HZ",
                    help="real-time run at this rate against rig simdevice (default: lock-step)")
+    from rig.benchmarks.realtime import add_device_core_option
+
+    add_device_core_option(p)
 
 
 def realtime_run(rate_hz: float, seconds: float, *, watchdog_ms: int = 500,
-                 link_dir: str | None = None) -> dict:
+                 link_dir: str | None = None, device_core: str = "shared") -> dict:
     """EXCHANGE at rate_hz, paced by the wall clock, for `seconds`, against `rig simdevice
     serial` (free-running) in a subprocess (rig.benchmarks.realtime: both sides SCHED_FIFO
-    when allowed). Returns the link's figures (tests use it too)."""
+    when allowed, on one core unless device_core="free"). Returns the link's figures (tests
+    use it too)."""
     import contextlib
     import tempfile
 
@@ -44,8 +48,8 @@ def realtime_run(rate_hz: float, seconds: float, *, watchdog_ms: int = 500,
     with contextlib.ExitStack() as stack:
         links = link_dir or stack.enter_context(tempfile.TemporaryDirectory())
         started = start_simdevice(stack, ["serial", "--period", str(1.0 / rate_hz),
-                                          "--link-dir", links])
-        host_realtime(stack)
+                                          "--link-dir", links], device_core)
+        host = host_realtime(stack, device_core)
         daq = stack.enter_context(SerialDAQ(port=started["port"], period_s=1.0 / rate_hz,
                                             watchdog_ms=watchdog_ms))
         r = paced_exchanges(daq, rate_hz, seconds, (1000, 1900))
@@ -54,12 +58,15 @@ def realtime_run(rate_hz: float, seconds: float, *, watchdog_ms: int = 500,
     r["device"] = {"status": report.status, "rx_crc_errors": report.rx_crc_errors,
                    "wdt_trips": report.wdt_trips}
     r["device_fifo_priority"] = started.get("fifo_priority")
+    r["device_core"], r["device_cpu"], r["host_cpu"] = device_core, started.get("cpu"), host["cpu"]
     return r
 
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
     if args.rate > 0:
-        r = realtime_run(args.rate, args.seconds)
+        from rig.benchmarks.realtime import placement
+
+        r = realtime_run(args.rate, args.seconds, device_core=args.device_core)
         lk, dv = r["link"], r["device"]
         text = (f"serial in real time over a pty: {r['rate_hz']:g} Hz for {r['elapsed_s']:.1f} s, "
                 f"{r['exchanges']} exchanges, {r['failed']} failed\n"
@@ -68,8 +75,8 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
                 f"windows) {lk['host_stalls']}\n"
                 f"  round trip p50 {r['rtt_p50_ms']:.3f} ms  p99 {r['rtt_p99_ms']:.3f} ms  max "
                 f"{r['rtt_max_ms']:.3f} ms; device: bad frames {dv['rx_crc_errors']}, watchdog "
-                f"trips {dv['wdt_trips']}; load average {r['load_average'][0]:.2f}; device "
-                f"SCHED_FIFO {r['device_fifo_priority'] or 'refused'}")
+                f"trips {dv['wdt_trips']}; load average {r['load_average'][0]:.2f}\n"
+                f"  {placement(r)}")
         return r, text
     import tempfile
     import time

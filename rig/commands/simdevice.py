@@ -47,6 +47,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "own CPU; this keeps the host's other work from delaying the simulated "
                    "one's answers; the JSON line's fifo_priority says what was granted). "
                    "Default 0: normal scheduling")
+    g.add_argument("--cpu", type=int, default=None, metavar="N",
+                   help="pin the device's threads to core N (-1: the last core, where a loop "
+                   "pins itself by default; the JSON line's cpu says what was granted). "
+                   "Default: not pinned")
     g = p.add_argument_group("plant")
     g.add_argument("--start-at-op", action="store_true",
                    help="start with the tanks settled at the operating point (pump 2 at u0_v) "
@@ -150,6 +154,8 @@ def run(args: argparse.Namespace) -> int:
         _probability("byte-errors", args.byte_errors)
     if not 0 <= args.priority <= 99:
         raise RigError(f"--priority must be 0..99, got {args.priority}")
+    if args.cpu is not None and args.cpu < -1:
+        raise RigError(f"--cpu must be a core number or -1 (the last core), got {args.cpu}")
     board = build_board(cfg, lockstep_period_s=period if args.lockstep else None,
                         start_at_op=args.start_at_op)
     _faults(args, board)
@@ -162,13 +168,14 @@ def run(args: argparse.Namespace) -> int:
     mode = "lock-step" if args.lockstep else "free-running"
     info: dict = {"kind": args.kind, "mode": mode, "period_s": period,
                   "device_id": board.identity.device_id}
-    if args.priority:
+    if args.priority or args.cpu is not None:
         from rig.rt import RealtimeSettings
 
-        # the calling thread, before the device's threads start: they inherit it (not pinned:
-        # a loop on this host pins itself to a core)
-        granted = RealtimeSettings(priority=args.priority, cpu=-2).apply()
+        # the calling thread, before the device's threads start: they inherit it
+        granted = RealtimeSettings(priority=args.priority,
+                                   cpu=-2 if args.cpu is None else args.cpu).apply()
         info["fifo_priority"] = granted["fifo_priority"]
+        info["cpu"] = granted["cpu"]
     with ExitStack() as stack:
         if args.kind == "serial":
             from sim.serial_device import SerialDevice

@@ -108,11 +108,17 @@ class RawReading:
     rtt_s: float = 0.0  # host round-trip time of the exchange
 
 
-# A wait that returns this much after its deadline means the host did not run the driver (a
+# A wait that returns this much later than it asked means the host did not run the driver (a
 # VM stall, a higher-priority task; wake-ups are normally tens of microseconds late). The
-# device's answer goes through the same host, so the backends give it one fresh window and
-# count the stall (LinkStats.host_stalls) instead of calling it a timeout.
+# device's answer goes through the same host, so the backends give the device back the part
+# of its window that was left when the driver was last seen running, and count the stall
+# (LinkStats.host_stalls) instead of calling it a timeout. To see a stall inside the window,
+# not only at its end, a backend waits in slices of at most STALL_POLL_S (an answer normally
+# comes within the first: no extra wake-up), and absorbs at most MAX_STALLS per attempt, so
+# that a host that hardly runs the driver still gets its timeouts.
 HOST_STALL_S = 0.002
+STALL_POLL_S = 0.001
+MAX_STALLS = 4
 
 
 @dataclass

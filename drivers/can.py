@@ -17,8 +17,10 @@ attempt half of it, the retry what is left. On a real bus an attempt needs at le
 time of three frames; a period shorter than that is reported (event) and the exchange gets
 the wire time. At an attempt's deadline the frames already queued are still taken; an
 attempt whose wait the host overran by more than drivers.base.HOST_STALL_S (the host did not
-run the driver, nor the path to the node) gets one fresh window, counted in
-`stats.host_stalls` and reported as a `host_stall` event, never as a timeout.
+run the driver, nor the path to the node) gives the node back what was left of its window when
+the driver was last seen running (the wait is sliced, drivers.base.STALL_POLL_S, so a stall
+inside the window counts too), counted in `stats.host_stalls` and reported as a `host_stall`
+event, never as a timeout.
 
 Heartbeat supervision happens at each call (the loop calls every period): the node is lost
 after `heartbeat_timeout_s` without HEARTBEAT (counted, event, LinkLost). Exchanges that fail
@@ -50,6 +52,8 @@ from drivers import can_codec as codec
 from drivers.base import (
     DAQ,
     HOST_STALL_S,
+    MAX_STALLS,
+    STALL_POLL_S,
     DAQError,
     DeviceInfo,
     DeviceSilent,
@@ -312,27 +316,37 @@ class CanDAQ(DAQ):
         levels: bytes | None = None
         ids = self.ids
         bus = self._bus
-        stalled = last_look = False
+        last_look = False
+        stalls = 0
+        seen = t_send  # the last time this driver was seen running (before the send)
+        asked = 0.0  # how long the wait since then was asked to take at most
         while True:
             now = time.monotonic()
+            gap = now - seen - asked
+            if gap > HOST_STALL_S and stalls < MAX_STALLS:
+                # The wait took well longer than asked: the host stopped this process (a VM
+                # stall, a higher-priority task), and the device's answer goes through the
+                # same host. The device gets back the part of its window that was left when
+                # the driver was last seen running; counted and reported, never hidden.
+                stalls += 1
+                self.stats.host_stalls += 1
+                self.stats.host_stall_s += gap
+                back = max(end - seen, 0.0)
+                self._event("host_stall", f"seq {seq}: this host did not run the driver for "
+                            f"{gap * 1e3:.1f} ms; the device gets back {back * 1e3:.1f} ms",
+                            seq=seq, late_ms=gap * 1e3, back_ms=back * 1e3)
+                end = now + back
+                last_look = False
+            seen = now
             left = end - now
             if left <= 0:
-                if not stalled and -left > HOST_STALL_S:
-                    # This process ran again well after its deadline: the host stopped it
-                    # (a VM stall, a higher-priority task), and the device's answer goes
-                    # through the same host. One fresh window, counted and reported.
-                    stalled = True
-                    self.stats.host_stalls += 1
-                    self.stats.host_stall_s += -left
-                    self._event("host_stall", f"seq {seq}: this host ran the driver "
-                                f"{-left * 1e3:.1f} ms after its deadline; the device gets a "
-                                "fresh window", seq=seq, late_ms=-left * 1e3)
-                    end = now + (end - t_send)
-                    continue
                 # past the deadline: take the frames already queued, without waiting
+                if not last_look:
+                    late = -left
                 last_look, left = True, 0.0
+            asked = left if left < STALL_POLL_S else STALL_POLL_S
             try:
-                msg = bus.recv(timeout=left)
+                msg = bus.recv(timeout=asked)
             except can.CanError as e:
                 self._bus_error(f"receive failed: {e}")
                 raise _Fail("bus") from e
@@ -340,7 +354,8 @@ class CanDAQ(DAQ):
                 if last_look:
                     self.stats.timeouts += 1
                     self._event("timeout", f"no answer to seq {seq} within "
-                                f"{(end - t_send) * 1e3:.1f} ms", seq=seq)
+                                f"{(end - t_send) * 1e3:.1f} ms", seq=seq, late_ms=late * 1e3,
+                                window_ms=(end - t_send) * 1e3)
                     raise _Fail("timeout")
                 continue
             self.stats.frames_rx += 1

@@ -11,8 +11,9 @@ What the driver guarantees:
   within `exchange_timeout_s` <= the period, unless the host itself stops the driver: an
   answer already in the OS buffer at the deadline is taken, and a wait the host overran by
   more than 2 ms (a VM stall: neither the driver nor the path to the device ran) gives the
-  device one fresh window, counted in `stats.host_stalls` and reported as a `host_stall`
-  event.
+  device back what was left of its window when the driver was last seen running (the wait is
+  sliced, drivers.base.STALL_POLL_S, so a stall inside the window counts too), counted in
+  `stats.host_stalls` and reported as a `host_stall` event.
 - Anomalies are counted in `self.stats` and each one is also a `LinkEvent` (poll_events()).
 - On open: HELLO (protocol 1, 4 inputs, 2 outputs), READ_STATUS, SET_WATCHDOG from the
   config.
@@ -52,6 +53,8 @@ from drivers import serial_codec as sc
 from drivers.base import (
     DAQ,
     HOST_STALL_S,
+    MAX_STALLS,
+    STALL_POLL_S,
     DAQError,
     DeviceFault,
     DeviceInfo,
@@ -504,24 +507,30 @@ class SerialDAQ(DAQ):
             raise self._link_lost(e) from None
         st.frames_tx += 1
         want = ftype | sc.ANSWER
-        stalled = False
+        stalls = 0
+        seen = deadline - timeout_s  # the last time this driver was seen running (the
+        # write counts: a stall inside it is a stall of the window)
+        asked = 0.0  # how long the wait since then was asked to take at most
         try:
             while True:
                 now = time.monotonic()
-                remaining = deadline - now
-                if remaining <= 0 and not stalled and -remaining > HOST_STALL_S:
-                    # This process ran again well after its deadline: the host stopped it (a
+                gap = now - seen - asked
+                if gap > HOST_STALL_S and stalls < MAX_STALLS:
+                    # The wait took well longer than asked: the host stopped this process (a
                     # VM stall, a higher-priority task), and a simulated or USB device's
-                    # answer goes through the same host. The window was not the device's to
-                    # use: one fresh window from now, counted and reported, never hidden.
-                    stalled = True
+                    # answer goes through the same host. The device gets back the part of
+                    # its window that was left when the driver was last seen running;
+                    # counted and reported, never hidden.
+                    stalls += 1
                     st.host_stalls += 1
-                    st.host_stall_s += -remaining
-                    self._event("host_stall", f"{name}: this host ran the driver "
-                                f"{-remaining * 1e3:.1f} ms after its deadline; the device "
-                                f"gets a fresh {timeout_s * 1e3:.1f} ms", late_ms=-remaining * 1e3)
-                    deadline = now + timeout_s
-                    remaining = timeout_s
+                    st.host_stall_s += gap
+                    back = deadline - seen
+                    self._event("host_stall", f"{name}: this host did not run the driver for "
+                                f"{gap * 1e3:.1f} ms; the device gets back {back * 1e3:.1f} ms",
+                                late_ms=gap * 1e3, back_ms=back * 1e3)
+                    deadline = now + back
+                seen = now
+                remaining = deadline - now
                 if remaining <= 0:
                     # Past the deadline, but this process may have been descheduled while
                     # the answer arrived in time: take what the OS already holds before
@@ -541,8 +550,9 @@ class SerialDAQ(DAQ):
                         return self._check_type(answer, want, name)
                     if dec.crc_errors > crc0:
                         raise self._crc_failed(name)
-                    raise self._timeout(name, timeout_s)
-                self._set_read_timeout(remaining)
+                    raise self._timeout(name, timeout_s, late_s=-remaining)
+                asked = remaining if remaining < STALL_POLL_S else STALL_POLL_S
+                self._set_read_timeout(asked)
                 data = ser.read(_needed(dec))
                 if not data:
                     continue  # the deadline check above ends it
@@ -608,11 +618,16 @@ class SerialDAQ(DAQ):
             raise DeviceNack(code, name)
         raise self._bad_answer(f"answer to {name} has type {sc.type_name(f.type)}")
 
-    def _timeout(self, name: str, timeout_s: float, why: str = "") -> _AttemptFailed:
+    def _timeout(self, name: str, timeout_s: float, why: str = "",
+                 late_s: float | None = None) -> _AttemptFailed:
+        """late_s: how long after its deadline the driver looked (under HOST_STALL_S)."""
         self.stats.timeouts += 1
         msg = (f"no answer to {name} from {self.port} within {timeout_s * 1e3:.1f} ms"
                + (f" ({why})" if why else ""))
-        self._event("timeout", msg)
+        if late_s is None:
+            self._event("timeout", msg, window_ms=timeout_s * 1e3)
+        else:
+            self._event("timeout", msg, window_ms=timeout_s * 1e3, late_ms=late_s * 1e3)
         return _AttemptFailed(DeviceSilent(msg))
 
     def _crc_failed(self, name: str) -> _AttemptFailed:

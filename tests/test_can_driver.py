@@ -93,6 +93,9 @@ def test_late_answers_are_discarded_as_stale(rig):
     for _ in range(20):
         check_reading(daq.exchange((1, 2)), 0, (1, 2))
     assert daq.stats.timeouts == 2 and daq.stats.retries == 1
+    # each timeout says how long after its deadline the driver looked (no stall: < 2 ms)
+    late = [e.data["late_ms"] for e in daq.poll_events() if e.kind == "timeout"]
+    assert len(late) == 2 and all(0.0 <= v < 2.0 for v in late), late
     assert daq.stats.seq_mismatches == 2  # the two late STATUS frames, discarded
     assert daq.stats.stale_frames == 2  # and their LEVELS
 
@@ -110,6 +113,43 @@ class _DescheduledAfterSend:
 
     def __getattr__(self, name):
         return getattr(self._bus, name)
+
+
+class _StalledInsideTheWait(_DescheduledAfterSend):
+    """The real python-can bus, but the OS takes the driver's CPU away for `stall_s` once,
+    inside the first wait after a send (a stall that ends before the deadline)."""
+
+    def send(self, msg, timeout=None):
+        self._bus.send(msg, timeout=timeout)
+        self._armed = True
+
+    def recv(self, timeout=None):
+        if not getattr(self, "_armed", False):
+            return self._bus.recv(timeout=timeout)
+        self._armed = False
+        time.sleep(self._stall_s)  # the wait's own timer runs on during the stall
+        return self._bus.recv(timeout=max(0.0, timeout - self._stall_s))
+
+
+def test_a_stall_inside_the_window_gives_the_node_that_time_back(rig):
+    """The host stops the driver for 15 ms early in its 25 ms wait and runs it again before
+    the deadline; the node (the same host) answers 8 ms after the deadline. The wait is sliced
+    (drivers.base.STALL_POLL_S), so the driver sees the stall and gives the node back its
+    window: no timeout, no retry, one host stall. (Waiting to the deadline in one piece, it
+    would see nothing and time out.)"""
+    board, node, daq, _ = rig
+    w = daq.attempt_timeout_s
+    assert w == pytest.approx(0.025)
+    daq._bus = _StalledInsideTheWait(daq._bus, 0.015)
+    board.faults.late_s = w + 0.008
+    check_reading(daq.exchange((5, 6)), 0, (5, 6))
+    s = daq.stats
+    assert (s.host_stalls, s.timeouts, s.retries) == (1, 0, 0), s
+    ev = [e for e in daq.poll_events() if e.kind == "host_stall"]
+    assert len(ev) == 1 and 13.0 < ev[0].data["late_ms"] < 15.0 + 10.0
+    assert ev[0].data["back_ms"] == pytest.approx(w * 1e3, abs=1.0)
+    board.faults.late_s = 0.0
+    daq._bus = daq._bus._bus
 
 
 def test_a_wait_the_host_overran_gives_the_node_a_fresh_window(rig):

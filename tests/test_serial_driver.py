@@ -360,6 +360,48 @@ class _DescheduledAfterWrite:
         setattr(self._ser, name, value)
 
 
+class _StalledInsideTheWait(_DescheduledAfterWrite):
+    """The real pty port, but the OS takes the driver's CPU away for `stall_s` once, inside
+    the first wait after a write (a stall that ends before the deadline)."""
+
+    def write(self, data):
+        object.__setattr__(self, "_armed", True)
+        return self._ser.write(data)
+
+    def read(self, n):
+        if not self.__dict__.get("_armed"):
+            return self._ser.read(n)
+        object.__setattr__(self, "_armed", False)
+        # the wait's own timer runs on during the stall: what is left of it after the stall
+        asked = self._ser.timeout
+        time.sleep(self._stall_s)
+        self._ser.timeout = max(0.0, asked - self._stall_s)
+        try:
+            return self._ser.read(n)
+        finally:
+            self._ser.timeout = asked
+
+
+def test_a_stall_inside_the_window_gives_the_device_that_time_back(daq, dev, board):
+    """The host stops the driver for 15 ms early in its wait and runs it again before the
+    deadline; the device (the same host) answers 8 ms after the deadline. The wait is sliced
+    (drivers.base.STALL_POLL_S), so the driver sees the stall and gives the device back its
+    window: no timeout, no retry, one host stall. (Waiting to the deadline in one piece, it
+    would see nothing and time out.)"""
+    w = daq.request_timeout_s
+    assert 0.015 + 0.003 < w < 0.04
+    board.faults.late_s = w + 0.008
+    daq._ser = _StalledInsideTheWait(daq._ser, 0.015)
+    r = daq.exchange((300, 400))
+    assert r.ao_applied == (300, 400)
+    s = daq.stats
+    assert (s.host_stalls, s.timeouts, s.retries) == (1, 0, 0), s
+    ev = [e for e in daq.poll_events() if e.kind == "host_stall"]
+    assert len(ev) == 1 and 13.0 < ev[0].data["late_ms"] < 15.0 + 10.0
+    assert ev[0].data["back_ms"] == pytest.approx(w * 1e3, abs=1.0)
+    board.faults.late_s = 0.0
+
+
 def test_an_answer_that_came_in_time_while_the_driver_was_descheduled_is_no_timeout(daq, dev):
     """The answer lies in the OS's buffer when the driver runs again past its deadline: it is
     taken (one non-blocking read), not counted as a timeout and retried."""
@@ -392,6 +434,9 @@ def test_a_wait_the_host_overran_gives_the_device_a_fresh_window(daq, dev, board
     with pytest.raises(DeviceSilent):
         daq.exchange((300, 400))
     assert daq.stats.timeouts >= 1 and daq.stats.host_stalls == 1
+    # each timeout says how long after its deadline the driver looked (no stall: < 2 ms)
+    late = [e.data["late_ms"] for e in daq.poll_events() if e.kind == "timeout"]
+    assert len(late) == daq.stats.timeouts and all(0.0 <= v < 2.0 for v in late), late
     board.faults.late_s = 0.0
     time.sleep(0.25)  # the device's late answers go by
 

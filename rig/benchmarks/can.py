@@ -58,6 +58,7 @@ def realtime_run(transport: str, rate_hz: float, seconds: float,
         host_realtime,
         paced_exchanges,
         start_simdevice,
+        start_vm_witness,
     )
 
     period = 1.0 / rate_hz
@@ -80,9 +81,10 @@ def realtime_run(transport: str, rate_hz: float, seconds: float,
             stack.callback(node.stop)
             daq = CanDAQ(channel=channel, period_s=period)
             where = "node in this process"
+        witness = start_vm_witness(stack)  # (before this thread is pinned)
         host = host_realtime(stack, device_core)
         stack.enter_context(daq)
-        r = paced_exchanges(daq, rate_hz, seconds, (1000, 1900))
+        r = paced_exchanges(daq, rate_hz, seconds, (1000, 1900), witness)
         last = daq.exchange((0, 0))
         r["link"] = daq.stats.as_dict()
     r["transport"], r["device"] = transport, where
@@ -94,9 +96,10 @@ def realtime_run(transport: str, rate_hz: float, seconds: float,
 
 
 def _realtime_line(r: dict) -> str:
-    from rig.benchmarks.realtime import placement
+    from rig.benchmarks.realtime import late_looks, placement
 
     lk = r["link"]
+    late = late_looks(r)
     return (f"  {r['transport']:8s} {r['rate_hz']:g} Hz for {r['elapsed_s']:.1f} s "
             f"({r['device']}): {r['exchanges']} exchanges, {r['failed']} failed; timeouts "
             f"{lk['timeouts']}, retries {lk['retries']}, crc errors {lk['crc_errors']}, unpaired "
@@ -104,7 +107,7 @@ def _realtime_line(r: dict) -> str:
             f"rtt p50 {r['rtt_p50_ms']:.3f} ms "
             f"p99 {r['rtt_p99_ms']:.3f} ms max {r['rtt_max_ms']:.3f} ms; watchdog tripped "
             f"{'yes' if r['watchdog_tripped'] else 'no'}; {placement(r)}; load average "
-            f"{r['load_average'][0]:.2f}")
+            f"{r['load_average'][0]:.2f}" + (f"\n    {late}" if late else ""))
 
 
 def _codec_figures(n: int) -> dict:

@@ -51,6 +51,23 @@ def add_device_core_option(p) -> None:
                    "as late answers)")
 
 
+def late_looks(r: dict) -> str:
+    """The timeouts' and host stalls' lateness, for a run's text line."""
+    out = []
+    for kind, word in (("timeout", "timeouts"), ("host_stall", "host stalls")):
+        late = [e["late_ms"] for e in r["link_events"] if e["kind"] == kind
+                and e["late_ms"] is not None]
+        if late:
+            out.append(f"{word}: the driver looked {', '.join(f'{v:.2f}' for v in late[:8])}"
+                       f"{' ...' if len(late) > 8 else ''} ms after its deadline")
+    vm = r.get("vm")
+    if vm and vm["timeouts"]:
+        out.append(f"{vm['in_vm_stalls']} of the {vm['timeouts']} timeouts inside a stall of "
+                   f"the whole VM (a witness loop on another core saw {vm['witness_stalls']} "
+                   "stalls over 0.3 ms)")
+    return "; ".join(out)
+
+
 def placement(r: dict) -> str:
     """How a run's two sides were placed, for its text line."""
     if r["device_core"] == "shared":
@@ -118,10 +135,40 @@ def host_realtime(stack: contextlib.ExitStack, device_core: str = "shared") -> d
     return granted
 
 
-def paced_exchanges(daq, rate_hz: float, seconds: float, ao: tuple[int, int]) -> dict:
+def start_vm_witness(stack: contextlib.ExitStack):
+    """The stall witness of `rig bench loop` (rig.benchmarks.witness) on the cores other than
+    the shared one, below the host side's priority; None on a one-core machine. Its stalls
+    are the whole VM's when the link's timeouts coincide with them (vm_attribution)."""
+    from rig.benchmarks.loop import start_witness
+    from rig.rt import helper_cpus
+
+    return start_witness(stack, helper_cpus(SHARED_CPU), HOST_PRIORITY - 10, None)
+
+
+def vm_attribution(events: list[dict], witness: dict) -> dict:
+    """How many of the run's timeouts fell, window and late look included, inside a stall
+    that the witness on another core had at the same time (the whole VM stopped)."""
+    stalls = witness.get("stalls") or []
+    tol = 0.5e-3
+    seen = 0
+    timeouts = [e for e in events if e["kind"] == "timeout"]
+    for e in timeouts:
+        end = e["t_mono"]
+        start = end - ((e["window_ms"] or 0.0) + (e["late_ms"] or 0.0)) * 1e-3
+        if any(s <= end + tol and s + n >= start - tol for s, n in stalls):
+            seen += 1
+    return {"timeouts": len(timeouts), "in_vm_stalls": seen, "witness_stalls": len(stalls),
+            "witness_fifo": bool(witness.get("fifo", False))}
+
+
+def paced_exchanges(daq, rate_hz: float, seconds: float, ao: tuple[int, int],
+                    witness=None) -> dict:
     """One daq.exchange(ao) per period on absolute deadlines for `seconds`: the round trips,
-    the device clock's span, the failed exchanges (first few messages) and the elapsed time."""
+    the device clock's span, the failed exchanges (first few messages), the elapsed time, the
+    link's timeouts and host stalls and, with a `witness` (start_vm_witness), how many of the
+    timeouts the whole VM had."""
     from drivers.base import DAQError
+    from rig.benchmarks.loop import stop_witness
 
     period = 1.0 / rate_hz
     n = int(round(seconds * rate_hz))
@@ -140,6 +187,12 @@ def paced_exchanges(daq, rate_hz: float, seconds: float, ao: tuple[int, int]) ->
         time.sleep(max(0.0, deadline - time.monotonic()))
     elapsed = time.monotonic() - t_start
     rtts.sort()
+    seen = stop_witness(witness)
+    # the link's timeouts and host stalls, with how long after its deadline the driver looked
+    events = [{"t_s": round(e.t_mono - t_start, 3), "t_mono": e.t_mono, "kind": e.kind,
+               "late_ms": e.data.get("late_ms"), "window_ms": e.data.get("window_ms")}
+              for e in daq.poll_events() if e.kind in ("timeout", "host_stall")]
+    vm = vm_attribution(events, seen) if witness is not None else None
     return {
         "rate_hz": rate_hz, "exchanges": n, "elapsed_s": elapsed, "failed": len(failures),
         "failures": failures[:5],
@@ -147,5 +200,5 @@ def paced_exchanges(daq, rate_hz: float, seconds: float, ao: tuple[int, int]) ->
         "rtt_p99_ms": rtts[int(len(rtts) * 0.99)] * 1e3 if rtts else None,
         "rtt_max_ms": rtts[-1] * 1e3 if rtts else None,
         "device_clock_s": (t_dev[-1] - t_dev[0]) if len(t_dev) > 1 else 0.0,
-        "load_average": os.getloadavg(),
+        "load_average": os.getloadavg(), "link_events": events[:50], "vm": vm,
     }

@@ -43,16 +43,22 @@ def realtime_run(rate_hz: float, seconds: float, *, watchdog_ms: int = 500,
     import tempfile
 
     from drivers.serial import SerialDAQ
-    from rig.benchmarks.realtime import host_realtime, paced_exchanges, start_simdevice
+    from rig.benchmarks.realtime import (
+        host_realtime,
+        paced_exchanges,
+        start_simdevice,
+        start_vm_witness,
+    )
 
     with contextlib.ExitStack() as stack:
         links = link_dir or stack.enter_context(tempfile.TemporaryDirectory())
         started = start_simdevice(stack, ["serial", "--period", str(1.0 / rate_hz),
                                           "--link-dir", links], device_core)
+        witness = start_vm_witness(stack)  # (before this thread is pinned)
         host = host_realtime(stack, device_core)
         daq = stack.enter_context(SerialDAQ(port=started["port"], period_s=1.0 / rate_hz,
                                             watchdog_ms=watchdog_ms))
-        r = paced_exchanges(daq, rate_hz, seconds, (1000, 1900))
+        r = paced_exchanges(daq, rate_hz, seconds, (1000, 1900), witness)
         report = daq.read_status()
         r["link"] = daq.stats.as_dict()
     r["device"] = {"status": report.status, "rx_crc_errors": report.rx_crc_errors,
@@ -64,7 +70,7 @@ def realtime_run(rate_hz: float, seconds: float, *, watchdog_ms: int = 500,
 
 def run(args: argparse.Namespace) -> tuple[dict, str]:
     if args.rate > 0:
-        from rig.benchmarks.realtime import placement
+        from rig.benchmarks.realtime import late_looks, placement
 
         r = realtime_run(args.rate, args.seconds, device_core=args.device_core)
         lk, dv = r["link"], r["device"]
@@ -76,7 +82,7 @@ def run(args: argparse.Namespace) -> tuple[dict, str]:
                 f"  round trip p50 {r['rtt_p50_ms']:.3f} ms  p99 {r['rtt_p99_ms']:.3f} ms  max "
                 f"{r['rtt_max_ms']:.3f} ms; device: bad frames {dv['rx_crc_errors']}, watchdog "
                 f"trips {dv['wdt_trips']}; load average {r['load_average'][0]:.2f}\n"
-                f"  {placement(r)}")
+                f"  {placement(r)}" + (f"\n  {late_looks(r)}" if late_looks(r) else ""))
         return r, text
     import tempfile
     import time

@@ -62,9 +62,9 @@ def late_looks(r: dict) -> str:
                        f"{' ...' if len(late) > 8 else ''} ms after its deadline")
     vm = r.get("vm")
     if vm and vm["timeouts"]:
-        out.append(f"{vm['in_vm_stalls']} of the {vm['timeouts']} timeouts inside a stall of "
-                   f"the whole VM (a witness loop on another core saw {vm['witness_stalls']} "
-                   "stalls over 0.3 ms)")
+        out.append(f"{vm['in_vm_stalls']} of the {vm['timeouts']} timeouts while a witness "
+                   "loop on the other core was stalled too (the host stopped that core as well; "
+                   f"it saw {vm['witness_stalls']} stalls over 0.3 ms in the run)")
     return "; ".join(out)
 
 
@@ -147,7 +147,8 @@ def start_vm_witness(stack: contextlib.ExitStack):
 
 def vm_attribution(events: list[dict], witness: dict) -> dict:
     """How many of the run's timeouts fell, window and late look included, inside a stall
-    that the witness on another core had at the same time (the whole VM stopped)."""
+    that the witness on the other core had at the same time. A device on the host side's core
+    still depends on the other one: the kernel may run the pty's (tty) work there."""
     stalls = witness.get("stalls") or []
     tol = 0.5e-3
     seen = 0

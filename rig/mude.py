@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rig.discrete import DelayBuffer, DelayLine, Lag1, LagRatio
+from rig.discrete import DelayLine, Lag1, LagRatio
 
 
 @dataclass(frozen=True)
@@ -85,35 +85,56 @@ class IndependentMude:
 
     Internals after each step: r_prime, dhat, u (unlimited), u_sat (what the model branch
     was fed), u_delayed (Dl u_sat, the model's delayed input).
+
+    The blocks are rig.discrete's scalar ones (Gf Pn^-1 a LagRatio, Gf a Lag1, e^{-tau s} a
+    DelayBuffer) with their recurrences written out here: one call per period instead of
+    four (the virtual-time loop runs 100 000 periods a second). tests/test_mude.py checks
+    that the result is the blocks' own, bit for bit.
     """
+
+    __slots__ = ("design", "line", "u_min", "u_max", "antiwindup", "r_prime", "dhat", "u",
+                 "u_sat", "u_delayed", "_c1", "_gf", "_d", "_w0", "_w1", "_n", "_next",
+                 "_buf", "_i", "_c1_y", "_c1_x", "_gf_y")
 
     def __init__(self, design: MudeDesign, *, u_min: float = -math.inf,
                  u_max: float = math.inf, antiwindup: bool = True):
-        self.design = design
-        d = design
-        self.line = DelayLine.for_model(d.tau, d.T, d.h)
+        self.design = d = design
+        self.line = line = DelayLine.for_model(d.tau, d.T, d.h)
         self.u_min, self.u_max, self.antiwindup = u_min, u_max, antiwindup
-        self._c1 = LagRatio(T_num=d.T, T_den=d.Tf, h=d.h, gain=1.0 / d.k)  # Gf Pn^-1
-        self._gf = Lag1(d.Tf, d.h)  # Gf
-        self._dl = DelayBuffer(self.line)  # e^{-tau s}
-        # the blocks' methods bound once (step() runs every period; reset() keeps the blocks)
-        self._c1_step, self._gf_advance, self._dl_step = (self._c1.step, self._gf.advance,
-                                                          self._dl.step)
+        c1 = LagRatio(T_num=d.T, T_den=d.Tf, h=d.h, gain=1.0 / d.k)  # Gf Pn^-1
+        gf = Lag1(d.Tf, d.h)  # Gf
+        self._c1 = (c1.ad, c1.g, c1.an, c1.dc_gain())
+        self._gf = (gf.a, gf.c)
+        # e^{-tau s}: DelayBuffer's ring (push x[n], read w0 x[n-d] + w1 x[n-d-1])
+        self._d, self._w0, self._w1 = line.d, line.w0, line.w1
+        self._n = line.d + 2
+        self._next = [*range(1, self._n), 0]
+        self._buf = [0.0] * self._n
+        self._i = 0
+        self._c1_y = self._c1_x = self._gf_y = 0.0
         self.r_prime = self.dhat = self.u = self.u_sat = self.u_delayed = 0.0
 
     def reset(self, y: float = 0.0, u: float = 0.0) -> None:
         """Steady state with output y and input u (bumpless start): dhat = y/k - u."""
-        self._c1.reset(y)
-        self._dl.reset(u)
-        self._gf.reset(u)
+        self._c1_x = y
+        self._c1_y = y * self._c1[3]
+        self._buf = [u] * self._n
+        self._i = 0
+        a, c = self._gf
+        self._gf_y = u * c / (1.0 - a) if a < 1.0 else 0.0
         self.u = self.u_sat = self.u_delayed = u
         self.dhat = y / self.design.k - u
         self.r_prime = u + self.dhat
 
     def step(self, y: float, r_prime: float) -> float:
         # ZOH(Gf) is strictly proper: its output now needs Dl u_sat of the previous sample,
-        # which is only known once the previous u was computed (hence advance(), not step()).
-        self.dhat = dhat = self._c1_step(y) - self._gf_advance(self.u_delayed)
+        # which is only known once the previous u was computed (Lag1.advance, not step).
+        ad, g, an, _ = self._c1
+        self._c1_y = c1 = ad * self._c1_y + g * (y - an * self._c1_x)
+        self._c1_x = y
+        a, c = self._gf
+        self._gf_y = gf = a * self._gf_y + c * self.u_delayed
+        self.dhat = dhat = c1 - gf
         u = r_prime - dhat
         self.r_prime = r_prime
         self.u = u
@@ -123,7 +144,12 @@ class IndependentMude:
         else:
             u_sat = u
         self.u_sat = u_sat
-        self.u_delayed = self._dl_step(u_sat)  # Dl u_sat at this sample
+        i = self._i  # Dl u_sat at this sample (DelayBuffer.step)
+        buf = self._buf
+        buf[i] = u_sat
+        j = i - self._d  # 0 <= d <= n - 2: a negative index is the same slot mod n
+        self.u_delayed = self._w0 * buf[j] + self._w1 * buf[j - 1]
+        self._i = self._next[i]
         return u
 
     def applied(self, u_applied: float) -> None:
@@ -138,37 +164,68 @@ class IndependentMude:
         if not self.antiwindup:
             return
         self.u_sat = u_applied
-        self.u_delayed = self._dl.replace_last(u_applied)
+        # DelayBuffer.replace_last: overwrite the last push, read that step's output again
+        n, d, buf = self._n, self._d, self._buf
+        j = (self._i - 1) % n
+        buf[j] = u_applied
+        self.u_delayed = self._w0 * buf[(j - d) % n] + self._w1 * buf[(j - d - 1) % n]
 
 
 class FullMude:
-    """Independent loop plus the two-degree-of-freedom outer part: step(y, c) -> u."""
+    """Independent loop plus the two-degree-of-freedom outer part: step(y, c) -> u.
+
+    Gm Pn^-1 (a LagRatio), Gm (a Lag1) and the set-point's e^{-tau s} (a DelayBuffer) written
+    out as in IndependentMude."""
+
+    __slots__ = ("design", "inner", "_gm_pn", "_gm", "_Q", "_d", "_w0", "_w1", "_n", "_next",
+                 "_buf", "_i", "_m_y", "_m_x", "_g_y", "_g_x", "_inner_step")
 
     def __init__(self, design: MudeDesign, *, u_min: float = -math.inf,
                  u_max: float = math.inf, antiwindup: bool = True):
         d = design
         self.design = design
         self.inner = IndependentMude(design, u_min=u_min, u_max=u_max, antiwindup=antiwindup)
-        self._gm_pn = LagRatio(T_num=d.T, T_den=d.Tm, h=d.h, gain=1.0 / d.k)  # Gm Pn^-1
-        self._gm = Lag1(d.Tm, d.h)  # Gm
-        self._dl_c = DelayBuffer(self.inner.line)  # e^{-tau s} on the set-point path
+        gm_pn = LagRatio(T_num=d.T, T_den=d.Tm, h=d.h, gain=1.0 / d.k)  # Gm Pn^-1
+        gm = Lag1(d.Tm, d.h)  # Gm
+        self._gm_pn = (gm_pn.ad, gm_pn.g, gm_pn.an, gm_pn.dc_gain())
+        self._gm = (gm.a, gm.c)
         self._Q = d.Q  # (a property of the design: computed once, not every period)
-        # bound once, as in IndependentMude
-        self._gm_pn_step, self._gm_step, self._dl_c_step, self._inner_step = (
-            self._gm_pn.step, self._gm.step, self._dl_c.step, self.inner.step)
+        line = self.inner.line  # e^{-tau s} on the set-point path
+        self._d, self._w0, self._w1 = line.d, line.w0, line.w1
+        self._n = line.d + 2
+        self._next = [*range(1, self._n), 0]
+        self._buf = [0.0] * self._n
+        self._i = 0
+        self._m_y = self._m_x = self._g_y = self._g_x = 0.0
+        self._inner_step = self.inner.step
 
     def reset(self, y: float = 0.0, u: float = 0.0, c: float | None = None) -> None:
         """Steady state at output y, input u and set-point c (default c = y)."""
         c = y if c is None else c
         self.inner.reset(y, u)
-        self._gm_pn.reset(c)
-        self._dl_c.reset(c)
-        self._gm.reset(c)
+        self._m_x = c
+        self._m_y = c * self._gm_pn[3]
+        self._buf = [c] * self._n
+        self._i = 0
+        a, g = self._gm
+        self._g_x = c
+        self._g_y = c * g / (1.0 - a) if a < 1.0 else 0.0
 
     def step(self, y: float, c: float) -> float:
+        ad, g, an, _ = self._gm_pn
+        self._m_y = m = ad * self._m_y + g * (c - an * self._m_x)
+        self._m_x = c
+        i = self._i  # the delayed set-point (DelayBuffer.step)
+        buf = self._buf
+        buf[i] = c
+        j = i - self._d
+        dc = self._w0 * buf[j] + self._w1 * buf[j - 1]
+        self._i = self._next[i]
+        a, cg = self._gm
+        self._g_y = gm = a * self._g_y + cg * self._g_x  # Lag1.step
+        self._g_x = dc
         Q = self._Q
-        gc = self._gm_pn_step(c) + Q * self._gm_step(self._dl_c_step(c))
-        return self._inner_step(y, gc - Q * y)
+        return self._inner_step(y, m + Q * gm - Q * y)
 
     def applied(self, u_applied: float) -> None:
         """See IndependentMude.applied (deviation units)."""

@@ -206,3 +206,65 @@ def test_delay_buffer_replace_last_rewrites_history(tau):
         else:
             a.replace_last(x)
     assert a.step(0.0) == pytest.approx(b.step(0.0), abs=1e-12)
+
+
+class _BlockMude:
+    """MUDE composed of rig.discrete's scalar blocks, one call per block, as the paper's
+    Fig. 2 reads: the reference that rig.mude's written-out recurrences must equal."""
+
+    def __init__(self, d: MudeDesign, u_min: float, u_max: float):
+        from rig.discrete import Lag1, LagRatio
+
+        line = DelayLine.for_model(d.tau, d.T, d.h)
+        self.lo, self.hi, self.Q = u_min, u_max, d.Q
+        self.c1 = LagRatio(T_num=d.T, T_den=d.Tf, h=d.h, gain=1.0 / d.k)
+        self.gf, self.dl = Lag1(d.Tf, d.h), DelayBuffer(line)
+        self.gm_pn = LagRatio(T_num=d.T, T_den=d.Tm, h=d.h, gain=1.0 / d.k)
+        self.gm, self.dl_c = Lag1(d.Tm, d.h), DelayBuffer(line)
+        self.k, self.u_delayed = d.k, 0.0
+
+    def reset(self, y, u, c):
+        self.c1.reset(y)
+        self.dl.reset(u)
+        self.gf.reset(u)
+        self.gm_pn.reset(c)
+        self.dl_c.reset(c)
+        self.gm.reset(c)
+        self.u_delayed = u
+
+    def step(self, y, c):
+        gc = self.gm_pn.step(c) + self.Q * self.gm.step(self.dl_c.step(c))
+        r_prime = gc - self.Q * y
+        self.dhat = self.c1.step(y) - self.gf.advance(self.u_delayed)
+        u = r_prime - self.dhat
+        u_sat = self.lo if u < self.lo else self.hi if u > self.hi else u
+        self.u_delayed = self.dl.step(u_sat)
+        return u, r_prime
+
+    def applied(self, ua):
+        self.u_delayed = self.dl.replace_last(ua)
+
+
+@pytest.mark.parametrize("case", CASES[:2] + CASES[4:])
+def test_written_out_recurrences_are_the_blocks_bit_for_bit(case):
+    """rig.mude writes the blocks' recurrences out (speed); every output and internal equals
+    the composition of rig.discrete's Lag1 / LagRatio / DelayBuffer exactly, through
+    saturation, read-back feedback (applied) and a reset."""
+    k, T, tau, h = case
+    des = _design(k, T, tau, h, Tm=0.7 * tau)
+    rng = np.random.default_rng(3)
+    for start in ((0.0, 0.0, 0.0), (0.4, -0.1, 0.6)):
+        flat, ref = FullMude(des, u_min=-0.5, u_max=0.8), _BlockMude(des, -0.5, 0.8)
+        flat.reset(*start)
+        ref.reset(*start)
+        for n in range(400):
+            y, c = rng.normal(0.0, 0.5), (n // 60) % 3 * 0.4
+            u = flat.step(y, c)
+            u_ref, rp_ref = ref.step(y, c)
+            assert (u, flat.r_prime, flat.dhat) == (u_ref, rp_ref, ref.dhat), n
+            assert flat.u_delayed == ref.u_delayed, n
+            if n % 7 == 3:
+                ua = 0.9 * flat.inner.u_sat
+                flat.applied(ua)
+                ref.applied(ua)
+                assert flat.u_delayed == ref.u_delayed, n

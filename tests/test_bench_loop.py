@@ -143,3 +143,25 @@ def test_witness_names_real_time_threads_on_the_loop_core():
     mine = [n for n in seen["rt_neighbours"] if n["pid"] == rival.pid]
     assert mine and mine[0]["priority"] == 1
     assert all(n["pid"] != os.getpid() for n in seen["rt_neighbours"])
+
+
+def test_bench_virtual_repeats_and_reports_the_median(tmp_path):
+    """`rig bench virtual --repeat 3 --keep DIR --json`: three runs of the whole loop, each
+    recorded to its own MCAP file that reads back with every period, and the headline figure
+    is the median of the three."""
+    from rig.reader import load
+
+    out = subprocess.run([sys.executable, "-m", "rig.cli", "bench", "virtual", "--periods",
+                          "3000", "--repeat", "3", "--keep", str(tmp_path), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    runs = r["runs_periods_per_s"]
+    assert len(runs) == 3 and r["periods_per_s"] == sorted(runs)[1]
+    assert r["periods"] == 3000 and r["recorder"]["dropped"] == 0
+    for i in (1, 2, 3):
+        run = load(tmp_path / f"bench_virtual-{i}.mcap")
+        assert len(run.samples["t_s"]) == 3000
+    bad = subprocess.run([sys.executable, "-m", "rig.cli", "bench", "virtual", "--repeat", "0"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--repeat must be >= 1, got 0" in bad.stderr

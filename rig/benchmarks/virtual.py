@@ -4,6 +4,10 @@ The whole closed loop as `rig run` runs it on the sim backend: ControlLoop on a 
 the lock-step SimDAQ (TankDAQ board logic + the nonlinear four-tank plant), the supervisor,
 full MUDE, and recording to MCAP through the recorder process (--no-record: MemorySink).
 --profile runs it under cProfile and prints where the time goes.
+
+The run is repeated (--repeat, default 3, each with a fresh rig and recorder) and the
+headline figure is the median: on a shared VM one 2-second run moves by 10 % with the hour
+and the neighbours. Every run's figure is printed too.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--periods", type=int, default=200_000,
                    help="control periods to run (default 200000)")
+    p.add_argument("--repeat", type=int, default=3,
+                   help="runs, each with a fresh rig; the median is the figure (default 3)")
     p.add_argument("--no-record", action="store_true", help="MemorySink instead of MCAP")
     p.add_argument("--profile", action="store_true", help="run under cProfile, print the top")
     p.add_argument("--keep", metavar="DIR", help="keep the recording in DIR")
@@ -27,6 +33,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace):
+    from rig.errors import RigError
+
+    if args.repeat < 1:
+        raise RigError(f"--repeat must be >= 1, got {args.repeat}")
+    n_runs = 1 if args.profile else args.repeat
+    # (with --keep, one recording per run: bench_virtual-1.mcap ...)
+    runs = [_run_once(args, "bench_virtual" if n_runs == 1 else f"bench_virtual-{i + 1}")
+            for i in range(n_runs)]
+    rates = sorted(r["periods_per_s"] for r, _ in runs)
+    median = rates[len(rates) // 2] if len(rates) % 2 else sum(rates[len(rates) // 2 - 1:
+                                                                     len(rates) // 2 + 1]) / 2
+    result, text = min(runs, key=lambda rt: abs(rt[0]["periods_per_s"] - median))
+    result = dict(result, periods_per_s=median, us_per_period=1e6 / median,
+                  runs_periods_per_s=[r["periods_per_s"] for r, _ in runs])
+    if len(runs) > 1:
+        text = (f"rig bench virtual: median {median:,.0f} periods/s of {len(runs)} runs "
+                f"({', '.join(f'{r:,.0f}' for r in result['runs_periods_per_s'])}); the median "
+                f"run:\n  " + text)
+    return result, text
+
+
+def _run_once(args: argparse.Namespace, name: str):
     from drivers.calibration import Calibration
     from rig.benchmarks.loop import bench_policy, open_bench_rig
     from rig.clock import VirtualClock
@@ -38,7 +66,7 @@ def run(args: argparse.Namespace):
     n = max(1, args.periods)
     profile_text = ""
     with contextlib.ExitStack() as stack:
-        daq, sink = open_bench_rig(stack, args, cfg, "bench_virtual", realtime=False)
+        daq, sink = open_bench_rig(stack, args, cfg, name, realtime=False)
         loop = ControlLoop(daq, Calibration.from_config(cfg.calibration), cfg,
                            clock=VirtualClock(), sink=sink)
         policy = bench_policy(cfg, h)

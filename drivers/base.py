@@ -114,11 +114,12 @@ class RawReading:
 # of its window that was left when the driver was last seen running, and count the stall
 # (LinkStats.host_stalls) instead of calling it a timeout. To see a stall inside the window,
 # not only at its end, a backend waits in slices of at most STALL_POLL_S (an answer normally
-# comes within the first: no extra wake-up), and absorbs at most MAX_STALLS per attempt, so
-# that a host that hardly runs the driver still gets its timeouts.
+# comes within the first: no extra wake-up). It absorbs at most MAX_STALL_S of stalls per
+# attempt: longer than the bursts measured on this VM (several stalls within about 100 ms),
+# short enough that a host stopped for longer (a suspend) still ends the exchange.
 HOST_STALL_S = 0.002
 STALL_POLL_S = 0.001
-MAX_STALLS = 4
+MAX_STALL_S = 0.25
 
 
 @dataclass

@@ -52,7 +52,7 @@ from drivers import can_codec as codec
 from drivers.base import (
     DAQ,
     HOST_STALL_S,
-    MAX_STALLS,
+    MAX_STALL_S,
     STALL_POLL_S,
     DAQError,
     DeviceInfo,
@@ -317,18 +317,18 @@ class CanDAQ(DAQ):
         ids = self.ids
         bus = self._bus
         last_look = False
-        stalls = 0
+        absorbed = 0.0  # stall time given back in this attempt
         seen = t_send  # the last time this driver was seen running (before the send)
         asked = 0.0  # how long the wait since then was asked to take at most
         while True:
             now = time.monotonic()
             gap = now - seen - asked
-            if gap > HOST_STALL_S and stalls < MAX_STALLS:
+            if gap > HOST_STALL_S and absorbed + gap <= MAX_STALL_S:
                 # The wait took well longer than asked: the host stopped this process (a VM
                 # stall, a higher-priority task), and the device's answer goes through the
                 # same host. The device gets back the part of its window that was left when
                 # the driver was last seen running; counted and reported, never hidden.
-                stalls += 1
+                absorbed += gap
                 self.stats.host_stalls += 1
                 self.stats.host_stall_s += gap
                 back = max(end - seen, 0.0)

@@ -53,7 +53,7 @@ from drivers import serial_codec as sc
 from drivers.base import (
     DAQ,
     HOST_STALL_S,
-    MAX_STALLS,
+    MAX_STALL_S,
     STALL_POLL_S,
     DAQError,
     DeviceFault,
@@ -507,7 +507,7 @@ class SerialDAQ(DAQ):
             raise self._link_lost(e) from None
         st.frames_tx += 1
         want = ftype | sc.ANSWER
-        stalls = 0
+        absorbed = 0.0  # stall time given back in this attempt
         seen = deadline - timeout_s  # the last time this driver was seen running (the
         # write counts: a stall inside it is a stall of the window)
         asked = 0.0  # how long the wait since then was asked to take at most
@@ -515,13 +515,13 @@ class SerialDAQ(DAQ):
             while True:
                 now = time.monotonic()
                 gap = now - seen - asked
-                if gap > HOST_STALL_S and stalls < MAX_STALLS:
+                if gap > HOST_STALL_S and absorbed + gap <= MAX_STALL_S:
                     # The wait took well longer than asked: the host stopped this process (a
                     # VM stall, a higher-priority task), and a simulated or USB device's
                     # answer goes through the same host. The device gets back the part of
                     # its window that was left when the driver was last seen running;
                     # counted and reported, never hidden.
-                    stalls += 1
+                    absorbed += gap
                     st.host_stalls += 1
                     st.host_stall_s += gap
                     back = deadline - seen

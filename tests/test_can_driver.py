@@ -152,6 +152,23 @@ def test_a_stall_inside_the_window_gives_the_node_that_time_back(rig):
     daq._bus = daq._bus._bus
 
 
+def test_a_stall_longer_than_max_stall_s_still_ends_the_exchange(rig):
+    """A host that stops the driver (and the node) for longer than MAX_STALL_S, as a
+    suspend would: not absorbed, the exchange times out."""
+    from drivers.base import MAX_STALL_S
+
+    board, node, daq, _ = rig
+    real = daq._bus
+    daq._bus = _DescheduledAfterSend(real, MAX_STALL_S + 0.05)
+    board.faults.late_s = MAX_STALL_S + 0.06
+    with pytest.raises(DeviceSilent):
+        daq.exchange((5, 6))
+    assert daq.stats.host_stalls == 0 and daq.stats.timeouts >= 1
+    daq._bus = real
+    board.faults.late_s = 0.0
+    time.sleep(0.1)  # the late answers go by
+
+
 def test_a_wait_the_host_overran_gives_the_node_a_fresh_window(rig):
     """The host stops the driver for 40 ms after PUMP_CMD (longer than the 25 ms attempt) and
     the node answers 45 ms after it: a host stall, counted and reported, with one fresh

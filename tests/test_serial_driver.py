@@ -402,6 +402,22 @@ def test_a_stall_inside_the_window_gives_the_device_that_time_back(daq, dev, boa
     board.faults.late_s = 0.0
 
 
+def test_a_stall_longer_than_max_stall_s_still_ends_the_exchange(daq, dev, board):
+    """A host that stops the driver (and the device) for longer than MAX_STALL_S, as a
+    suspend would: not absorbed, the exchange times out."""
+    from drivers.base import MAX_STALL_S
+
+    real = daq._ser
+    board.faults.late_s = MAX_STALL_S + 0.06
+    daq._ser = _DescheduledAfterWrite(real, MAX_STALL_S + 0.05)
+    with pytest.raises(DeviceSilent):
+        daq.exchange((300, 400))
+    assert daq.stats.host_stalls == 0 and daq.stats.timeouts == 1
+    daq._ser = real
+    board.faults.late_s = 0.0
+    time.sleep(0.1)  # the late answer goes by
+
+
 def test_an_answer_that_came_in_time_while_the_driver_was_descheduled_is_no_timeout(daq, dev):
     """The answer lies in the OS's buffer when the driver runs again past its deadline: it is
     taken (one non-blocking read), not counted as a timeout and retried."""

@@ -139,8 +139,8 @@ class LinkStats:
     bus_errors: int = 0
     heartbeat_losses: int = 0
     protocol_errors: int = 0  # answers that framed and passed CRC but broke the spec
-    host_stalls: int = 0  # waits this host overran (it did not run the driver): fresh windows
-    host_stall_s: float = 0.0  # how long past their deadlines those waits ran, in total
+    host_stalls: int = 0  # waits this host overran (it did not run the driver): absorbed
+    host_stall_s: float = 0.0  # how long the host did not run the driver in them, in total
 
     def as_dict(self) -> dict:
         return asdict(self)

@@ -620,7 +620,7 @@ class SerialDAQ(DAQ):
 
     def _timeout(self, name: str, timeout_s: float, why: str = "",
                  late_s: float | None = None) -> _AttemptFailed:
-        """late_s: how long after its deadline the driver looked (under HOST_STALL_S)."""
+        """late_s: how long after its deadline the driver looked."""
         self.stats.timeouts += 1
         msg = (f"no answer to {name} from {self.port} within {timeout_s * 1e3:.1f} ms"
                + (f" ({why})" if why else ""))

@@ -171,8 +171,9 @@ def test_a_stall_longer_than_max_stall_s_still_ends_the_exchange(rig):
 
 def test_a_wait_the_host_overran_gives_the_node_a_fresh_window(rig):
     """The host stops the driver for 40 ms after PUMP_CMD (longer than the 25 ms attempt) and
-    the node answers 45 ms after it: a host stall, counted and reported, with one fresh
-    window, not a timeout. An answer already queued at the deadline is taken, too."""
+    the node answers 45 ms after it: a host stall, counted and reported, the node's whole
+    window given back, not a timeout. An answer already queued at the deadline is taken,
+    too."""
     board, node, daq, _ = rig
     real = daq._bus
     daq._bus = _DescheduledAfterSend(real, 0.04)

@@ -432,9 +432,9 @@ def test_an_answer_that_came_in_time_while_the_driver_was_descheduled_is_no_time
 
 def test_a_wait_the_host_overran_gives_the_device_a_fresh_window(daq, dev, board):
     """The host stops the driver for 40 ms right after a request, and the device (the same
-    host) answers only 45 ms after it: not a timeout but a host stall, counted and reported,
-    with one fresh window. Without the stall a late answer is a timeout (the window was the
-    device's)."""
+    host) answers only 45 ms after it: not a timeout but a host stall, counted and reported;
+    the device gets its whole window back. Without the stall a late answer is a timeout (the
+    window was the device's)."""
     assert daq.request_timeout_s < 0.04
     real = daq._ser
     board.faults.late_s = 0.045

@@ -11,11 +11,12 @@ Where the device runs (`device_core`):
   pins itself. A real board answers on its own CPU, which this VM's host never stops. A
   simulated board on the other virtual CPU loses time whenever the host stops that CPU alone
   while the driver is on time: its answer comes late and the driver counts a timeout (measured
-  at 100 Hz for 60 s, three runs each: 2, 1 and 1 timeouts, every one a late answer, against
-  0, 0 and 0 shared). On the driver's own core a stall of the device is a stall of the driver
-  too, which the driver sees and gives a fresh window (drivers.base.HOST_STALL_S), as it would
-  with a real board that never stopped. The pty's kernel work still runs where the kernel puts
-  it.
+  at 100 Hz for 60 s unpinned: 2, 1 and 1 timeouts, every one a late answer). On the driver's
+  own core a stall of the device is a stall of the driver too, which the driver sees and
+  absorbs (drivers.base.HOST_STALL_S), as it would with a real board that never stopped. The
+  pty's kernel work still runs where the kernel puts it: the timeouts left (0-2 per 60 s
+  shared) fell while a witness loop on the other core was stalled, which the run reports
+  (start_vm_witness).
 - "free": neither side pinned, for comparison.
 """
 
@@ -52,14 +53,16 @@ def add_device_core_option(p) -> None:
 
 
 def late_looks(r: dict) -> str:
-    """The timeouts' and host stalls' lateness, for a run's text line."""
+    """How late the driver looked at its timeouts, and how long the host stalls it absorbed
+    were, for a run's text line."""
     out = []
-    for kind, word in (("timeout", "timeouts"), ("host_stall", "host stalls")):
+    for kind, what in (("timeout", "timeouts: the driver looked {} ms after its deadline"),
+                       ("host_stall", "host stalls absorbed: {} ms")):
         late = [e["late_ms"] for e in r["link_events"] if e["kind"] == kind
                 and e["late_ms"] is not None]
         if late:
-            out.append(f"{word}: the driver looked {', '.join(f'{v:.2f}' for v in late[:8])}"
-                       f"{' ...' if len(late) > 8 else ''} ms after its deadline")
+            out.append(what.format(", ".join(f"{v:.2f}" for v in late[:8])
+                                   + (" ..." if len(late) > 8 else "")))
     vm = r.get("vm")
     if vm and vm["timeouts"]:
         out.append(f"{vm['in_vm_stalls']} of the {vm['timeouts']} timeouts while a witness "

@@ -70,6 +70,7 @@ _FRAME_BITS = 135
 _WIRELESS = {"virtual"}  # interfaces with no wire time
 AUTO_CLEAR = ("never", "open", "reconnect")
 REOPEN_S = 0.5  # retry a failed interface this often
+RX_ERRORS_PER_ATTEMPT = 3  # receive errors that fail an attempt (one alone: a glitch)
 
 
 @dataclass
@@ -318,12 +319,17 @@ class CanDAQ(DAQ):
         bus = self._bus
         last_look = False
         absorbed = 0.0  # stall time given back in this attempt
-        seen = t_send  # the last time this driver was seen running (before the send)
+        # the last time this driver was seen running: before the send, so that a send that
+        # blocked (a stall, a full transmit queue) counts the same way: the node cannot answer
+        # a command it does not have yet
+        seen = t_send
         asked = 0.0  # how long the wait since then was asked to take at most
+        window = end - t_send  # the nominal window, for the timeout's report
+        rx_errors = 0
         while True:
             now = time.monotonic()
             gap = now - seen - asked
-            if gap > HOST_STALL_S and absorbed + gap <= MAX_STALL_S:
+            if gap > HOST_STALL_S and absorbed + gap <= MAX_STALL_S and end > seen:
                 # The wait took well longer than asked: the host stopped this process (a VM
                 # stall, a higher-priority task), and the device's answer goes through the
                 # same host. The device gets back the part of its window that was left when
@@ -331,7 +337,7 @@ class CanDAQ(DAQ):
                 absorbed += gap
                 self.stats.host_stalls += 1
                 self.stats.host_stall_s += gap
-                back = max(end - seen, 0.0)
+                back = end - seen
                 self._event("host_stall", f"seq {seq}: this host did not run the driver for "
                             f"{gap * 1e3:.1f} ms; the device gets back {back * 1e3:.1f} ms",
                             seq=seq, late_ms=gap * 1e3, back_ms=back * 1e3)
@@ -348,14 +354,20 @@ class CanDAQ(DAQ):
             try:
                 msg = bus.recv(timeout=asked)
             except can.CanError as e:
+                # Counted every time; a single one inside a window is a glitch that the
+                # answer may still follow (python-can's slcan on a pty now and then reports a
+                # read that returned nothing), a third one fails the attempt (unplugged).
                 self._bus_error(f"receive failed: {e}")
-                raise _Fail("bus") from e
+                rx_errors += 1
+                if rx_errors >= RX_ERRORS_PER_ATTEMPT or last_look:
+                    raise _Fail("bus") from e
+                continue
             if msg is None:
                 if last_look:
                     self.stats.timeouts += 1
                     self._event("timeout", f"no answer to seq {seq} within "
-                                f"{(end - t_send) * 1e3:.1f} ms", seq=seq, late_ms=late * 1e3,
-                                window_ms=(end - t_send) * 1e3)
+                                f"{window * 1e3:.1f} ms", seq=seq, late_ms=late * 1e3,
+                                window_ms=window * 1e3, absorbed_ms=absorbed * 1e3)
                     raise _Fail("timeout")
                 continue
             self.stats.frames_rx += 1

@@ -508,8 +508,10 @@ class SerialDAQ(DAQ):
         st.frames_tx += 1
         want = ftype | sc.ANSWER
         absorbed = 0.0  # stall time given back in this attempt
-        seen = deadline - timeout_s  # the last time this driver was seen running (the
-        # write counts: a stall inside it is a stall of the window)
+        # the last time this driver was seen running: before the write, so that a write that
+        # blocked (a stall, flow control) counts the same way: the device cannot answer a
+        # request it does not have yet
+        seen = deadline - timeout_s
         asked = 0.0  # how long the wait since then was asked to take at most
         try:
             while True:

@@ -1,14 +1,17 @@
 """Timing a driver's exchanges against its promise.
 
 An exchange returns within its timeout (plus the scheduler's wake-up latency), except when
-this host stopped the driver past a deadline: then the backend gives the device one fresh
-window (drivers.base.HOST_STALL_S), counted in stats.host_stalls, with the overrun summed in
-stats.host_stall_s. The clock subtracts exactly that, and nothing when no stall was counted.
+this host stopped the driver: then the backend moves the deadline on by the stall plus at
+most one wait slice (drivers.base.HOST_STALL_S, STALL_POLL_S), counted in stats.host_stalls,
+with the stall time summed in stats.host_stall_s. The clock subtracts exactly that bound, and
+nothing when no stall was counted.
 """
 
 from __future__ import annotations
 
 import time
+
+from drivers.base import STALL_POLL_S
 
 
 class ExchangeClock:
@@ -32,8 +35,8 @@ class ExchangeClock:
         n = s.host_stalls - self._n
         if n:
             self.stalls += 1
-            # each stall: the overrun itself, then a window no longer than the exchange's
-            elapsed -= (s.host_stall_s - self._s) + n * self.daq.exchange_timeout_s
+            # each stall moves the deadline on by the stall and at most one wait slice
+            elapsed -= (s.host_stall_s - self._s) + n * STALL_POLL_S
         self.last = elapsed
         self.longest = max(self.longest, elapsed)
         return False

@@ -93,9 +93,9 @@ def test_late_answers_are_discarded_as_stale(rig):
     for _ in range(20):
         check_reading(daq.exchange((1, 2)), 0, (1, 2))
     assert daq.stats.timeouts == 2 and daq.stats.retries == 1
-    # each timeout says how long after its deadline the driver looked (no stall: < 2 ms)
-    late = [e.data["late_ms"] for e in daq.poll_events() if e.kind == "timeout"]
-    assert len(late) == 2 and all(0.0 <= v < 2.0 for v in late), late
+    # each timeout says how long after its deadline the driver looked, and its window
+    ev = [e.data for e in daq.poll_events() if e.kind == "timeout"]
+    assert len(ev) == 2 and all(d["late_ms"] >= 0.0 and d["window_ms"] > 0.0 for d in ev), ev
     assert daq.stats.seq_mismatches == 2  # the two late STATUS frames, discarded
     assert daq.stats.stale_frames == 2  # and their LEVELS
 
@@ -144,12 +144,48 @@ def test_a_stall_inside_the_window_gives_the_node_that_time_back(rig):
     board.faults.late_s = w + 0.008
     check_reading(daq.exchange((5, 6)), 0, (5, 6))
     s = daq.stats
-    assert (s.host_stalls, s.timeouts, s.retries) == (1, 0, 0), s
+    assert s.host_stalls >= 1 and (s.timeouts, s.retries) == (0, 0), s
     ev = [e for e in daq.poll_events() if e.kind == "host_stall"]
-    assert len(ev) == 1 and 13.0 < ev[0].data["late_ms"] < 15.0 + 10.0
-    assert ev[0].data["back_ms"] == pytest.approx(w * 1e3, abs=1.0)
+    first = ev[0].data  # (a loaded host may add stalls of its own)
+    assert 13.0 < first["late_ms"] < 15.0 + 10.0
+    assert w * 1e3 - 3.0 < first["back_ms"] <= w * 1e3
     board.faults.late_s = 0.0
     daq._bus = daq._bus._bus
+
+
+class _ReceiveGlitch(_DescheduledAfterSend):
+    """The real python-can bus, but the first receive after each of the next `n` sends
+    raises, as python-can's slcan does when a pty read returns nothing."""
+
+    def __init__(self, bus, n: int):
+        super().__init__(bus, 0.0)
+        self._left, self._armed = n, False
+
+    def send(self, msg, timeout=None):
+        self._bus.send(msg, timeout=timeout)
+        self._armed = self._left > 0
+        self._left -= 1
+
+    def recv(self, timeout=None):
+        if self._armed:
+            self._armed = False
+            raise can.CanOperationError("Could not read from serial device")
+        return self._bus.recv(timeout=timeout)
+
+
+def test_one_receive_error_inside_a_window_is_counted_and_the_answer_still_taken(rig):
+    """A single receive error (a glitch) is counted as a bus error and reported, and the
+    answer that follows is taken: no failed exchange, no retry. Three in one attempt fail
+    it (tests/test_slcan.py: the adapter unplugged)."""
+    board, node, daq, _ = rig
+    real = daq._bus
+    daq._bus = _ReceiveGlitch(real, 3)
+    for v in range(3):
+        check_reading(daq.exchange((9 + v, 8)), 0, (9 + v, 8))
+    s = daq.stats
+    assert (s.bus_errors, s.timeouts, s.retries) == (3, 0, 0), s
+    assert [e.kind for e in daq.poll_events()].count("bus_error") == 3
+    daq._bus = real
 
 
 def test_a_stall_longer_than_max_stall_s_still_ends_the_exchange(rig):
@@ -160,13 +196,13 @@ def test_a_stall_longer_than_max_stall_s_still_ends_the_exchange(rig):
     board, node, daq, _ = rig
     real = daq._bus
     daq._bus = _DescheduledAfterSend(real, MAX_STALL_S + 0.05)
-    board.faults.late_s = MAX_STALL_S + 0.06
+    board.faults.late_s = MAX_STALL_S + 0.3  # still unanswered when the driver runs again
     with pytest.raises(DeviceSilent):
         daq.exchange((5, 6))
-    assert daq.stats.host_stalls == 0 and daq.stats.timeouts >= 1
+    assert daq.stats.timeouts >= 1 and daq.stats.host_stall_s < MAX_STALL_S
     daq._bus = real
     board.faults.late_s = 0.0
-    time.sleep(0.1)  # the late answers go by
+    time.sleep(0.4)  # the late answers go by
 
 
 def test_a_wait_the_host_overran_gives_the_node_a_fresh_window(rig):

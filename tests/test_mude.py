@@ -245,7 +245,8 @@ class _BlockMude:
         self.u_delayed = self.dl.replace_last(ua)
 
 
-@pytest.mark.parametrize("case", CASES[:2] + CASES[4:])
+@pytest.mark.parametrize("case", CASES + [(1.0, 1.0, 0.05, 0.1),   # delay under one sample
+                                          (1.0, 2.0, 0.3, 0.1)])   # a whole number of samples
 def test_written_out_recurrences_are_the_blocks_bit_for_bit(case):
     """rig.mude writes the blocks' recurrences out (speed); every output and internal equals
     the composition of rig.discrete's Lag1 / LagRatio / DelayBuffer exactly, through

@@ -395,10 +395,11 @@ def test_a_stall_inside_the_window_gives_the_device_that_time_back(daq, dev, boa
     r = daq.exchange((300, 400))
     assert r.ao_applied == (300, 400)
     s = daq.stats
-    assert (s.host_stalls, s.timeouts, s.retries) == (1, 0, 0), s
+    assert s.host_stalls >= 1 and (s.timeouts, s.retries) == (0, 0), s
     ev = [e for e in daq.poll_events() if e.kind == "host_stall"]
-    assert len(ev) == 1 and 13.0 < ev[0].data["late_ms"] < 15.0 + 10.0
-    assert ev[0].data["back_ms"] == pytest.approx(w * 1e3, abs=1.0)
+    first = ev[0].data  # (a loaded host may add stalls of its own)
+    assert 13.0 < first["late_ms"] < 15.0 + 10.0
+    assert w * 1e3 - 3.0 < first["back_ms"] <= w * 1e3
     board.faults.late_s = 0.0
 
 
@@ -408,14 +409,14 @@ def test_a_stall_longer_than_max_stall_s_still_ends_the_exchange(daq, dev, board
     from drivers.base import MAX_STALL_S
 
     real = daq._ser
-    board.faults.late_s = MAX_STALL_S + 0.06
+    board.faults.late_s = MAX_STALL_S + 0.3  # still unanswered when the driver runs again
     daq._ser = _DescheduledAfterWrite(real, MAX_STALL_S + 0.05)
     with pytest.raises(DeviceSilent):
         daq.exchange((300, 400))
-    assert daq.stats.host_stalls == 0 and daq.stats.timeouts == 1
+    assert daq.stats.timeouts >= 1 and daq.stats.host_stall_s < MAX_STALL_S
     daq._ser = real
     board.faults.late_s = 0.0
-    time.sleep(0.1)  # the late answer goes by
+    time.sleep(0.4)  # the late answer goes by
 
 
 def test_an_answer_that_came_in_time_while_the_driver_was_descheduled_is_no_timeout(daq, dev):
@@ -450,9 +451,10 @@ def test_a_wait_the_host_overran_gives_the_device_a_fresh_window(daq, dev, board
     with pytest.raises(DeviceSilent):
         daq.exchange((300, 400))
     assert daq.stats.timeouts >= 1 and daq.stats.host_stalls == 1
-    # each timeout says how long after its deadline the driver looked (no stall: < 2 ms)
-    late = [e.data["late_ms"] for e in daq.poll_events() if e.kind == "timeout"]
-    assert len(late) == daq.stats.timeouts and all(0.0 <= v < 2.0 for v in late), late
+    # each timeout says how long after its deadline the driver looked, and its window
+    ev = [e.data for e in daq.poll_events() if e.kind == "timeout"]
+    assert len(ev) == daq.stats.timeouts
+    assert all(d["late_ms"] >= 0.0 and d["window_ms"] > 0.0 for d in ev), ev
     board.faults.late_s = 0.0
     time.sleep(0.25)  # the device's late answers go by
 

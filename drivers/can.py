@@ -37,7 +37,9 @@ decision above the link. "open" clears a WDT_TRIPPED found at open; "reconnect" 
 the one a link loss left. ESTOP is never cleared automatically.
 
 Bus errors (can.CanError on send/receive, error frames) are counted in bus_errors; an
-interface that keeps failing is reopened on the next call.
+interface that keeps failing is reopened on the next call. A receive error inside an
+attempt's window is a glitch the answer may still follow (python-can's slcan reports a pty
+read that returned nothing); RX_ERRORS_PER_ATTEMPT of them fail the attempt.
 """
 
 from __future__ import annotations

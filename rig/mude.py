@@ -93,8 +93,8 @@ class IndependentMude:
     """
 
     __slots__ = ("design", "line", "u_min", "u_max", "antiwindup", "r_prime", "dhat", "u",
-                 "u_sat", "u_delayed", "_c1", "_gf", "_d", "_w0", "_w1", "_n", "_next",
-                 "_buf", "_i", "_c1_y", "_c1_x", "_gf_y")
+                 "u_sat", "u_delayed", "_c1_blk", "_gf_blk", "_c1", "_gf", "_d", "_w0", "_w1",
+                 "_n", "_next", "_buf", "_i", "_c1_y", "_c1_x", "_gf_y")
 
     def __init__(self, design: MudeDesign, *, u_min: float = -math.inf,
                  u_max: float = math.inf, antiwindup: bool = True):
@@ -103,7 +103,8 @@ class IndependentMude:
         self.u_min, self.u_max, self.antiwindup = u_min, u_max, antiwindup
         c1 = LagRatio(T_num=d.T, T_den=d.Tf, h=d.h, gain=1.0 / d.k)  # Gf Pn^-1
         gf = Lag1(d.Tf, d.h)  # Gf
-        self._c1 = (c1.ad, c1.g, c1.an, c1.dc_gain())
+        self._c1_blk, self._gf_blk = c1, gf  # their reset() gives the steady states
+        self._c1 = (c1.ad, c1.g, c1.an)
         self._gf = (gf.a, gf.c)
         # e^{-tau s}: DelayBuffer's ring (push x[n], read w0 x[n-d] + w1 x[n-d-1])
         self._d, self._w0, self._w1 = line.d, line.w0, line.w1
@@ -116,12 +117,12 @@ class IndependentMude:
 
     def reset(self, y: float = 0.0, u: float = 0.0) -> None:
         """Steady state with output y and input u (bumpless start): dhat = y/k - u."""
-        self._c1_x = y
-        self._c1_y = y * self._c1[3]
+        c1, gf = self._c1_blk, self._gf_blk
+        c1.reset(y)
+        gf.reset(u)
+        self._c1_x, self._c1_y, self._gf_y = c1.x_prev, c1.y, gf.y
         self._buf = [u] * self._n
         self._i = 0
-        a, c = self._gf
-        self._gf_y = u * c / (1.0 - a) if a < 1.0 else 0.0
         self.u = self.u_sat = self.u_delayed = u
         self.dhat = y / self.design.k - u
         self.r_prime = u + self.dhat
@@ -129,7 +130,7 @@ class IndependentMude:
     def step(self, y: float, r_prime: float) -> float:
         # ZOH(Gf) is strictly proper: its output now needs Dl u_sat of the previous sample,
         # which is only known once the previous u was computed (Lag1.advance, not step).
-        ad, g, an, _ = self._c1
+        ad, g, an = self._c1
         self._c1_y = c1 = ad * self._c1_y + g * (y - an * self._c1_x)
         self._c1_x = y
         a, c = self._gf
@@ -177,8 +178,9 @@ class FullMude:
     Gm Pn^-1 (a LagRatio), Gm (a Lag1) and the set-point's e^{-tau s} (a DelayBuffer) written
     out as in IndependentMude."""
 
-    __slots__ = ("design", "inner", "_gm_pn", "_gm", "_Q", "_d", "_w0", "_w1", "_n", "_next",
-                 "_buf", "_i", "_m_y", "_m_x", "_g_y", "_g_x", "_inner_step")
+    __slots__ = ("design", "inner", "_gm_pn_blk", "_gm_blk", "_gm_pn", "_gm", "_Q", "_d",
+                 "_w0", "_w1", "_n", "_next", "_buf", "_i", "_m_y", "_m_x", "_g_y", "_g_x",
+                 "_inner_step")
 
     def __init__(self, design: MudeDesign, *, u_min: float = -math.inf,
                  u_max: float = math.inf, antiwindup: bool = True):
@@ -187,7 +189,8 @@ class FullMude:
         self.inner = IndependentMude(design, u_min=u_min, u_max=u_max, antiwindup=antiwindup)
         gm_pn = LagRatio(T_num=d.T, T_den=d.Tm, h=d.h, gain=1.0 / d.k)  # Gm Pn^-1
         gm = Lag1(d.Tm, d.h)  # Gm
-        self._gm_pn = (gm_pn.ad, gm_pn.g, gm_pn.an, gm_pn.dc_gain())
+        self._gm_pn_blk, self._gm_blk = gm_pn, gm  # their reset() gives the steady states
+        self._gm_pn = (gm_pn.ad, gm_pn.g, gm_pn.an)
         self._gm = (gm.a, gm.c)
         self._Q = d.Q  # (a property of the design: computed once, not every period)
         line = self.inner.line  # e^{-tau s} on the set-point path
@@ -203,16 +206,15 @@ class FullMude:
         """Steady state at output y, input u and set-point c (default c = y)."""
         c = y if c is None else c
         self.inner.reset(y, u)
-        self._m_x = c
-        self._m_y = c * self._gm_pn[3]
+        gm_pn, gm = self._gm_pn_blk, self._gm_blk
+        gm_pn.reset(c)
+        gm.reset(c)
+        self._m_x, self._m_y, self._g_x, self._g_y = gm_pn.x_prev, gm_pn.y, gm.x_prev, gm.y
         self._buf = [c] * self._n
         self._i = 0
-        a, g = self._gm
-        self._g_x = c
-        self._g_y = c * g / (1.0 - a) if a < 1.0 else 0.0
 
     def step(self, y: float, c: float) -> float:
-        ad, g, an, _ = self._gm_pn
+        ad, g, an = self._gm_pn
         self._m_y = m = ad * self._m_y + g * (c - an * self._m_x)
         self._m_x = c
         i = self._i  # the delayed set-point (DelayBuffer.step)

@@ -11,7 +11,7 @@ import time
 import can
 import pytest
 from _can_rig import channel_name, check_reading, exchange_through_faults, make_board
-from _exchange_clock import ExchangeClock
+from _exchange_clock import ExchangeClock, assert_window_given_back
 
 from drivers import can_codec as codec
 from drivers.base import DeviceSilent, LinkLost, PortAbsent, Status
@@ -143,12 +143,7 @@ def test_a_stall_inside_the_window_gives_the_node_that_time_back(rig):
     daq._bus = _StalledInsideTheWait(daq._bus, 0.015)
     board.faults.late_s = w + 0.008
     check_reading(daq.exchange((5, 6)), 0, (5, 6))
-    s = daq.stats
-    assert s.host_stalls >= 1 and (s.timeouts, s.retries) == (0, 0), s
-    ev = [e for e in daq.poll_events() if e.kind == "host_stall"]
-    first = ev[0].data  # (a loaded host may add stalls of its own)
-    assert 13.0 < first["late_ms"] < 15.0 + 10.0
-    assert w * 1e3 - 3.0 < first["back_ms"] <= w * 1e3
+    assert_window_given_back(daq, w, 15.0)
     board.faults.late_s = 0.0
     daq._bus = daq._bus._bus
 

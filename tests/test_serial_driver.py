@@ -10,7 +10,7 @@ import threading
 import time
 
 import pytest
-from _exchange_clock import ExchangeClock
+from _exchange_clock import ExchangeClock, assert_window_given_back
 
 from drivers import serial_codec as sc
 from drivers.base import (
@@ -394,12 +394,7 @@ def test_a_stall_inside_the_window_gives_the_device_that_time_back(daq, dev, boa
     daq._ser = _StalledInsideTheWait(daq._ser, 0.015)
     r = daq.exchange((300, 400))
     assert r.ao_applied == (300, 400)
-    s = daq.stats
-    assert s.host_stalls >= 1 and (s.timeouts, s.retries) == (0, 0), s
-    ev = [e for e in daq.poll_events() if e.kind == "host_stall"]
-    first = ev[0].data  # (a loaded host may add stalls of its own)
-    assert 13.0 < first["late_ms"] < 15.0 + 10.0
-    assert w * 1e3 - 3.0 < first["back_ms"] <= w * 1e3
+    assert_window_given_back(daq, w, 15.0)
     board.faults.late_s = 0.0
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from rig.benchmarks.realtime import terminate
 from rig.cli import main
 
 pytestmark = pytest.mark.realtime
@@ -33,13 +34,7 @@ def simdevice(tmp_path: Path, *argv: str) -> Iterator[tuple[subprocess.Popen, di
         info = json.loads(proc.stdout.readline())
         yield proc, info
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        terminate(proc)
 
 
 def stop(proc: subprocess.Popen) -> tuple[int, str]:

@@ -88,6 +88,18 @@ def _cpu(device_core: str) -> int:
     return SHARED_CPU if device_core == "shared" else -2  # (< -1: not pinned)
 
 
+def terminate(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """SIGTERM (the device stops safely), then SIGKILL if it has not ended in timeout_s."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def start_simdevice(stack: contextlib.ExitStack, argv: list[str], device_core: str = "shared"
                     ) -> dict:
     """Start `rig simdevice ARGV --json --priority 50` (with `--cpu -1` when the device
@@ -98,15 +110,7 @@ def start_simdevice(stack: contextlib.ExitStack, argv: list[str], device_core: s
                              "--priority", str(DEVICE_PRIORITY), *pin],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
 
-    def stop() -> None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-    stack.callback(stop)
+    stack.callback(terminate, proc)
     ready, _, _ = select.select([proc.stdout], [], [], 30.0)
     if not ready:
         raise RuntimeError("rig simdevice printed nothing within 30 s")

@@ -5,8 +5,9 @@ session, and the live stream surviving its viewer. (What the viewer shows: test_
 from __future__ import annotations
 
 import json
+import os
+import re
 import signal
-import socket
 import subprocess
 import time
 
@@ -332,71 +333,56 @@ def test_review_of_nothing_is_exit_2(tmp_path, capsys):
     assert "no such session directory" in capsys.readouterr().err
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_for_port(port: int, timeout: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
+def _start_grpc_server(tmp_path) -> tuple[subprocess.Popen, str]:
+    """A rerun gRPC server on a port it picks itself (--port 0) and names in its log once it
+    is bound: a port found free beforehand could be taken by a parallel test's server."""
+    log = tmp_path / "server.log"
+    with log.open("w") as out:
+        server = subprocess.Popen([rerun_binary(), "--serve-grpc", "--port", "0",
+                                   "--bind", "127.0.0.1"], stdout=out, stderr=out,
+                                  env=dict(os.environ, NO_COLOR="1"))
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and server.poll() is None:
+        m = re.search(r"Listening for gRPC connections on 127\.0\.0\.1:(\d+)", log.read_text())
+        if m:
+            return server, f"rerun+http://127.0.0.1:{m[1]}/proxy"
         time.sleep(0.1)
-    pytest.fail(f"rerun gRPC server not listening on {port}")
+    server.kill()
+    server.wait()
+    pytest.fail(f"rerun --serve-grpc did not start listening: {log.read_text()[-500:]}")
 
 
-def _takes_a_client(url: str, tmp, timeout: float = 60.0) -> bool:
-    """The server answers a real client (a listening port is not yet a gRPC service that takes
-    a stream: on a busy machine the recorder's first write then failed with a transport
-    error and its live stream was lost)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        probe = subprocess.Popen([rerun_binary(), "--save", str(tmp / "probe.rrd"), url],
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(1.0)
-        probe.send_signal(signal.SIGINT)
-        try:
-            probe.wait(20)  # it stopped when told: it had its connection
-            return True
-        except subprocess.TimeoutExpired:
-            probe.kill()
-            probe.wait()
-    return False
+def _live_rows(rrd) -> tuple[int, int]:
+    """Sample rows and IFT iterations in a viewer's file so far (a --save client writes as it
+    receives)."""
+    try:
+        samples = sum(len(col) for chunks in sample_entities(rrd).values() for _, col in chunks)
+        ift = sum(len(c) for _, c in chunks_with(rrd, "/ift/iteration",
+                                                 "rig.IftIteration:message"))
+        return samples, ift
+    except Exception:  # noqa: BLE001 - no file yet, or its last chunk half written
+        return -1, -1
 
 
-def _live_rows(rrd) -> int:
-    return sum(len(col) for chunks in sample_entities(rrd).values() for _, col in chunks)
+def _stop_client(client: subprocess.Popen) -> None:
+    client.send_signal(signal.SIGINT)  # lets it finish the file
+    try:
+        client.wait(20)
+    except subprocess.TimeoutExpired:  # what it saved is on disk already
+        client.kill()
+        client.wait()
 
 
 @pytest.mark.slow
-@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the interrupted client's file
-def _start_grpc_server(tmp_path) -> tuple[subprocess.Popen, str]:
-    """A rerun gRPC server on a free port, answering clients. A port found free can be taken
-    by another test's server before this one binds it (parallel workers): then this server
-    exits, or the port answers for someone else; start again on another port."""
-    for _ in range(5):
-        port = _free_port()
-        url = f"rerun+http://127.0.0.1:{port}/proxy"
-        server = subprocess.Popen([rerun_binary(), "--serve-grpc", "--port", str(port),
-                                   "--bind", "127.0.0.1"],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        _wait_for_port(port)
-        if server.poll() is None and _takes_a_client(url, tmp_path) and server.poll() is None:
-            return server, url
-        server.kill()
-        server.wait()
-    # Rerun's own server, not tankrig, failed to take a client: on a heavily loaded machine
-    # that was seen to happen for minutes. Say so instead of calling the live stream broken.
-    pytest.skip("rerun's gRPC server did not take a client on this machine (five tries, "
-                "60 s each): the live stream could not be tested here")
-
-
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # a client's file while it runs
 def test_live_stream_reaches_a_viewer_and_survives_it_going_away(tmp_path):
     server, url = _start_grpc_server(tmp_path)
-    client = None
+    live = tmp_path / "live.rrd"
+    # a late-joining viewer gets what the server buffered; it writes its file as the stream
+    # arrives, so the test reads the file until the stream is in (no timed stop: a client
+    # told to stop before it had connected was seen to hang on a busy machine)
+    client = subprocess.Popen([rerun_binary(), "--save", str(live), url],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         cfg = override(Config(), {"record.live_rate_hz": 20.0})
         rec = Recorder.start(tmp_path, "run", cfg=cfg, live_url=url)
@@ -405,28 +391,12 @@ def test_live_stream_reaches_a_viewer_and_survives_it_going_away(tmp_path):
             rec.push(r)
         rec.ift_iteration(1, THETAS[0], COSTS[0], [0, 0, 0], [0, 0, 0])
         expected = len(decimate(block[:300, INDEX["t_s"]], 20.0, float("nan"))[0])
-        live = tmp_path / "live.rrd"
-        deadline = time.monotonic() + 180
-        got = -1
-        while got < expected and time.monotonic() < deadline:
-            # a late-joining viewer gets what the server buffered; on a busy machine the
-            # stream may still be on its way, or the client may not yet be connected when
-            # told to stop (then it can hang): look again with a new client
-            live.unlink(missing_ok=True)
-            client = subprocess.Popen([rerun_binary(), "--save", str(live), url],
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            time.sleep(2.0)
-            client.send_signal(signal.SIGINT)  # lets it finish the file
-            try:
-                client.wait(20)
-            except subprocess.TimeoutExpired:
-                client.kill()
-                client.wait()
-                continue
-            try:
-                got = _live_rows(live) if live.exists() else -1
-            except Exception:  # noqa: BLE001 - a file cut short: look again
-                got = -1
+        deadline = time.monotonic() + 300
+        while _live_rows(live) != (expected, 1) and time.monotonic() < deadline:
+            if client.poll() is not None:
+                break
+            time.sleep(0.5)
+        _stop_client(client)
         server.terminate()  # the viewer side goes away mid-run
         server.wait(60)
         for r in block[300:].tolist():
@@ -435,7 +405,7 @@ def test_live_stream_reaches_a_viewer_and_survives_it_going_away(tmp_path):
         summary = rec.close()
     finally:
         for p in (client, server):
-            if p is not None and p.poll() is None:
+            if p.poll() is None:
                 p.kill()
                 p.wait()
     assert summary["returncode"] == 0 and summary["samples"] == 600  # recording unharmed
@@ -443,14 +413,12 @@ def test_live_stream_reaches_a_viewer_and_survives_it_going_away(tmp_path):
 
     reader = RrdReader(live)
     assert {b.application_id for b in reader.blueprints()} == {APP_ID}
-    assert got == expected == 60
+    assert expected == 60 and _live_rows(live) == (60, 1)
     (entity,) = sample_entities(live)  # one run of the loop: one tab, on rig_time
     assert entity == "/live/000/sample"
     t = _rig_time(sample_entities(live)[entity])
     assert np.allclose(t, block[decimate(block[:300, INDEX["t_s"]], 20.0, float("nan"))[0],
                                 INDEX["t_s"]])
-    assert sum(len(c) for _, c in chunks_with(live, "/ift/iteration",
-                                               "rig.IftIteration:message")) == 1
 
 
 def test_review_of_a_recording_cut_short_shows_what_was_saved(tmp_path, capsys):

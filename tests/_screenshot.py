@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import glob
 import os
+import re
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -55,10 +55,23 @@ def viewer_binary() -> str:
     return str(exe)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def start_listening(cmd: list[str], log: Path, env: dict | None = None,
+                    timeout_s: float = 120.0) -> tuple[subprocess.Popen, str]:
+    """Start a Rerun viewer or server given `--port 0` (it picks a free port itself: one
+    found free beforehand can be taken by a parallel test first); its gRPC URL, read from
+    the line it logs once it is bound."""
+    with log.open("w") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=out,
+                                env=dict(env or os.environ, NO_COLOR="1"))
+    deadline = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        m = re.search(r"Listening for gRPC connections on ([\d.]+:\d+)", log.read_text())
+        if m:
+            return proc, f"rerun+http://{m[1]}/proxy"
+        time.sleep(0.1)
+    _stop(proc)
+    raise RuntimeError(f"{Path(cmd[0]).name} did not start listening (code "
+                       f"{proc.returncode}): {log.read_text()[-400:]}")
 
 
 def _stop(proc: subprocess.Popen | None) -> None:
@@ -107,16 +120,14 @@ class HeadlessViewer:
         import rerun as rr
 
         display = self._start_xvfb()
-        port = _free_port()
         env = dict(os.environ, DISPLAY=display, XDG_RUNTIME_DIR=self._runtime.name,
                    WGPU_BACKEND="vulkan")
         env.pop("WAYLAND_DISPLAY", None)
-        self.proc = subprocess.Popen([viewer_binary(), "--port", str(port), "--bind",
-                                      "127.0.0.1", "--window-size", self.size,
-                                      "--hide-welcome-screen"], env=env,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        self.url = f"rerun+http://127.0.0.1:{port}/proxy"  # for a live stream to it
         deadline = time.monotonic() + self.start_timeout_s
+        self.proc, self.url = start_listening(  # the url: for a live stream to it too
+            [viewer_binary(), "--port", "0", "--bind", "127.0.0.1", "--window-size",
+             self.size, "--hide-welcome-screen"], Path(self._runtime.name) / "viewer.log",
+            env, self.start_timeout_s)
         while True:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"the viewer exited at start (code {self.proc.returncode})")

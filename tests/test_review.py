@@ -5,13 +5,12 @@ session, and the live stream surviving its viewer. (What the viewer shows: test_
 from __future__ import annotations
 
 import json
-import os
-import re
 import signal
 import subprocess
 import time
 
 import _review_runs
+import _screenshot
 import numpy as np
 import pyarrow as pa
 import pytest
@@ -334,22 +333,8 @@ def test_review_of_nothing_is_exit_2(tmp_path, capsys):
 
 
 def _start_grpc_server(tmp_path) -> tuple[subprocess.Popen, str]:
-    """A rerun gRPC server on a port it picks itself (--port 0) and names in its log once it
-    is bound: a port found free beforehand could be taken by a parallel test's server."""
-    log = tmp_path / "server.log"
-    with log.open("w") as out:
-        server = subprocess.Popen([rerun_binary(), "--serve-grpc", "--port", "0",
-                                   "--bind", "127.0.0.1"], stdout=out, stderr=out,
-                                  env=dict(os.environ, NO_COLOR="1"))
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and server.poll() is None:
-        m = re.search(r"Listening for gRPC connections on 127\.0\.0\.1:(\d+)", log.read_text())
-        if m:
-            return server, f"rerun+http://127.0.0.1:{m[1]}/proxy"
-        time.sleep(0.1)
-    server.kill()
-    server.wait()
-    pytest.fail(f"rerun --serve-grpc did not start listening: {log.read_text()[-500:]}")
+    return _screenshot.start_listening([rerun_binary(), "--serve-grpc", "--port", "0",
+                                        "--bind", "127.0.0.1"], tmp_path / "server.log")
 
 
 def _live_rows(rrd) -> tuple[int, int]:

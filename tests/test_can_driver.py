@@ -112,6 +112,7 @@ def test_exchanges_return_exactly_what_the_board_sampled(rig):
     assert s.frames_tx == s.requests + 3  # + the NMT start, pre-operational, start
 
 
+@pytest.mark.slow
 def test_every_fault_counted_and_no_corrupt_reading_reaches_the_caller():
     """1 % corrupted answers, 1 % dropped commands, 3000 exchanges."""
     ch = channel_name()

@@ -28,6 +28,7 @@ def _fresh_dir(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # no rig.toml: the built-in simulated rig, as on a fresh machine
 
 
+@pytest.mark.slow
 def test_report_has_every_key_and_plausible_noise(capsys, tmp_path):
     rc, r, _ = check(capsys, tmp_path, "--seconds", "2")
     assert rc == 0
@@ -53,6 +54,7 @@ def test_human_output(capsys, tmp_path):
     assert "device: sim TankDAQ" in out and "noise cm" in out and "link:" in out
 
 
+@pytest.mark.slow
 @pytest.mark.realtime
 def test_jog_shows_the_level_change(capsys, tmp_path):
     rc, r, _ = check(capsys, tmp_path, "--seconds", "0.2", "--jog", "2", "6", "--for", "1.5",
@@ -65,6 +67,7 @@ def test_jog_shows_the_level_change(capsys, tmp_path):
     assert r["status"]["seen"] == 0
 
 
+@pytest.mark.slow
 @pytest.mark.realtime
 def test_jog_stops_at_the_level_limit(capsys, tmp_path):
     rc, r, _ = check(capsys, tmp_path, "--seconds", "0.2", "--jog", "2", "12", "--for", "20",
@@ -76,6 +79,7 @@ def test_jog_stops_at_the_level_limit(capsys, tmp_path):
     assert 27.0 < j["levels_after_cm"][1] < 27.6  # stopped at once: not much overshoot
 
 
+@pytest.mark.slow
 @pytest.mark.realtime
 def test_jog_stops_at_the_float_switch(capsys, tmp_path):
     rc, r, _ = check(capsys, tmp_path, "--seconds", "0.2", "--jog", "2", "12", "--for", "20",
@@ -118,6 +122,7 @@ def test_calibrate_finds_the_boards_true_calibration_and_writes_the_config(capsy
     assert abs(r2["levels_cm"][1]) < 0.1  # empty tank 2 now reads 0 cm (it read 0.38 before)
 
 
+@pytest.mark.slow
 def test_calibrate_interactive_reads_levels_from_stdin(capsys, tmp_path, monkeypatch):
     # nobody moves the water here: both answers describe an empty tank -> refused, not written
     monkeypatch.setattr("sys.stdin", io.StringIO("0\n10\n"))

@@ -114,6 +114,7 @@ def test_an_unstable_controller_runs_with_force_and_says_so(tmp_path, files):
     assert any(e["kind"] == "forced" and "UNSTABLE" in e["message"] for e in events)
 
 
+@pytest.mark.slow
 def test_out_onto_a_run_refuses_and_leaves_it_intact(tmp_path):
     out = tmp_path / "run"
     assert rig(tmp_path, "run", *DESIGN, "--duration", "30", "--out", str(out)).returncode == 0

@@ -7,6 +7,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from rig.recording import reader
 
 
@@ -19,6 +21,7 @@ def _run(tmp_path, cfgfile, out) -> float:
     return time.perf_counter() - t0
 
 
+@pytest.mark.slow
 def test_a_10_mb_config_starts_about_as_fast_as_a_small_one(tmp_path):
     body = "[loop]\nperiod_s = 0.1\n"
     small = tmp_path / "small.toml"

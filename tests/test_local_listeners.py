@@ -60,12 +60,14 @@ def loopback(addr: str) -> bool:
     return host in ("127.0.0.1", "[::1]") or host.startswith("127.")
 
 
+@pytest.mark.slow
 def test_rig_bench_loop_rerun_server_listens_on_loopback_only(tmp_path):
     local = listeners_while(tmp_path, ":", sys.executable, "-m", "rig.cli", "bench", "loop",
                             "--rate", "100", "--duration", "20", "--naive-duration", "1")
     assert all(loopback(a) for a in local), local
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="needs xvfb-run (a display)")
 def test_rig_run_live_viewer_listens_on_loopback_only(tmp_path):
     local = listeners_while(tmp_path, ":9876 ", "xvfb-run", "-a", sys.executable, "-m",
@@ -75,6 +77,7 @@ def test_rig_run_live_viewer_listens_on_loopback_only(tmp_path):
     assert all(loopback(a) for a in local), local
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="needs xvfb-run (a display)")
 def test_live_bind_lets_the_user_open_the_viewer_to_the_network(tmp_path):
     local = listeners_while(tmp_path, ":9876 ", "xvfb-run", "-a", sys.executable, "-m",

@@ -24,6 +24,7 @@ def check_subprocess(tmp_path, connect: list[str], *extra: str) -> dict:
     return json.loads(res.stdout)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("transport", ["--tcp", "--rtu"])
 def test_simdevice_modbus_and_check_as_on_a_fresh_machine(tmp_path, transport):
     with simdevice(tmp_path, "modbus", transport, "--start-at-op") as (proc, info):
@@ -39,6 +40,7 @@ def test_simdevice_modbus_and_check_as_on_a_fresh_machine(tmp_path, transport):
     assert rc == 0 and "rig simdevice: stopped" in err
 
 
+@pytest.mark.slow
 def test_simdevice_modbus_faults_are_counted_by_check(tmp_path):
     # about 180 requests at 0.1 each: every fault class shows (a miss has odds of 1e-8)
     with simdevice(tmp_path, "modbus", "--rtu", "--drop", "0.1", "--exception", "0.1",
@@ -74,6 +76,7 @@ def test_check_with_no_module_there_is_a_one_line_error(tmp_path, capsys):
     assert rc == 2 and "cannot connect" in err and len(err.splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_bench_modbus_prints_both_transports(capsys):
     assert main(["bench", "modbus", "--seconds", "0.3", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)

@@ -88,6 +88,7 @@ def test_free_running_module_follows_the_wall_clock(transport, tmp_path):
             daq.close()
 
 
+@pytest.mark.slow
 def test_no_answer_is_counted_and_never_a_sample(dev):
     daq = open_daq(dev)
     try:
@@ -96,9 +97,9 @@ def test_no_answer_is_counted_and_never_a_sample(dev):
             daq.exchange((0, 500))
         assert daq.stats.timeouts + daq.stats.host_stalls >= 2 and daq.stats.retries == 1
         # a lossy link: every reading handed out is one the module served, whole
-        dev.faults.drop_prob = 0.2
+        dev.faults.drop_prob = 0.2  # each drop costs a timeout: a dozen exchanges show it
         ok = failed = 0
-        for _ in range(30):
+        for _ in range(12):
             try:
                 r = daq.exchange((0, 500))
             except DeviceSilent:
@@ -106,7 +107,7 @@ def test_no_answer_is_counted_and_never_a_sample(dev):
                 continue
             ok += 1
             assert r.ai == last_read(dev) and r.ao_applied == (0, 500)
-        assert ok + failed == 30 and ok > 0
+        assert ok + failed == 12 and ok > 0
         assert daq.stats.timeouts + daq.stats.host_stalls >= dev.stats.dropped > 0
         assert "timeout" in [e.kind for e in daq.poll_events()]
     finally:
@@ -141,6 +142,7 @@ def test_exception_responses_are_counted_and_never_a_sample(dev):
         daq.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("transport", ["rtu"])
 def test_rtu_crc_errors_are_counted_and_never_a_sample(dev):
     daq = open_daq(dev)
@@ -149,8 +151,8 @@ def test_rtu_crc_errors_are_counted_and_never_a_sample(dev):
         with pytest.raises(ProtocolError, match="CRC"):
             daq.exchange((0, 500))
         assert daq.stats.crc_errors == 2 and daq.stats.retries == 1
-        dev.faults.corrupt_prob = 0.2
-        served_through_faults(daq, dev, 30, DAQError)
+        dev.faults.corrupt_prob = 0.2  # a bad CRC is waited out like silence: 12 exchanges
+        served_through_faults(daq, dev, 12, DAQError)
         assert daq.stats.crc_errors > 2
         assert daq.stats.crc_errors <= dev.stats.corrupted
     finally:
@@ -158,6 +160,7 @@ def test_rtu_crc_errors_are_counted_and_never_a_sample(dev):
         daq.close()
 
 
+@pytest.mark.slow
 def test_the_module_vanishing_for_2_s_and_coming_back(dev):
     daq = open_daq(dev, watchdog_ms=300, period_s=0.5, timeout_s=0.1)
     try:

@@ -24,6 +24,7 @@ def test_example1_default_method_within_001_for_several_seeds(seed):
     assert np.all(err < 3 * np.array(res["stop"]["se"])), (err, res["stop"]["se"])
 
 
+@pytest.mark.slow
 def test_example1_iterations_forces_exactly_n():
     res, _ = paper.example1(seed=1, iterations=4)
     assert len(res["theta"]) == 5 and res["stop"]["iterations"] == 4
@@ -48,6 +49,7 @@ def test_table1_default_method_every_case_within_001(seed):
         assert c["distance"] < 0.01, c
 
 
+@pytest.mark.slow
 def test_paper_method_is_biased_and_the_default_is_not():
     # the same seed and conditions: the paper's scheme stops further from the truth
     best, _ = paper.example1(seed=5)
@@ -55,6 +57,7 @@ def test_paper_method_is_biased_and_the_default_is_not():
     assert pap["distance"] > 2 * best["distance"]
 
 
+@pytest.mark.slow
 def test_example2_tuned_beats_original():
     res, _ = paper.example2(seed=4)
     o, t = res["original"], res["tuned"]
@@ -62,6 +65,7 @@ def test_example2_tuned_beats_original():
     assert t["tv_u"] * 5 <= o["tv_u"]
 
 
+@pytest.mark.slow
 def test_example3_close_to_paper_and_best_nyquist_fit():
     res, _ = paper.example3(seed=6)
     rel = np.abs(np.array(res["theta_final"]) / np.array(paper.PAPER_EXAMPLE3) - 1)
@@ -92,6 +96,7 @@ def test_cli_json_keys_and_plots(tmp_path, capsys):
     ("example2", ("theta_final", "original", "tuned")),
     ("example3", ("theta_final", "nyquist_rms")),
 ])
+@pytest.mark.slow
 def test_cli_other_examples_json(tmp_path, capsys, name, keys):
     rc = main(["paper", name, "--json", "--out", str(tmp_path / name), "--iterations", "2",
                "--initial", "0.9,1.1,1.1"])

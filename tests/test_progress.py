@@ -61,6 +61,7 @@ def test_display_for_picks_by_the_stream(tmp_path):
         os.close(master)
 
 
+@pytest.mark.slow
 def test_plain_lines_are_paced_by_the_plan_and_the_clock(tmp_path):
     path = tmp_path / "err"
     with open(path, "w") as f:
@@ -85,6 +86,7 @@ def _tune(out, *extra, stderr=subprocess.PIPE, timeout=300):
                           text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_plain_progress_off_a_terminal_is_a_line_per_experiment(tmp_path):
     t0 = time.monotonic()
     out = _tune(tmp_path / "s")
@@ -120,6 +122,7 @@ def _read_all(fd: int, proc: subprocess.Popen, timeout: float) -> bytes:
     return b"".join(chunks)
 
 
+@pytest.mark.slow
 def test_live_display_on_a_terminal_renders_and_ends_cleanly(tmp_path):
     master, slave = pty.openpty()
     env = {**os.environ, "TERM": "xterm-256color", "COLUMNS": "120", "LINES": "40"}

@@ -105,6 +105,7 @@ def test_file_from_another_protobuf_writer(tmp_path):
     assert np.array_equal(load(path).samples.block, np.array(rows))
 
 
+@pytest.mark.slow
 def test_a_file_cut_anywhere_loads_a_gap_free_prefix(tmp_path):
     """Wherever a crash cuts the file, the reader gives the rows of the complete chunks."""
     from rig.config import override

@@ -263,6 +263,7 @@ time.sleep(60)
 """
 
 
+@pytest.mark.slow
 def test_recording_is_finished_cleanly_when_the_control_process_dies(tmp_path):
     assert INDEX["wall_ns"] == 2 and N_FIELDS == 25  # as the script above assumes
     p = subprocess.Popen([sys.executable, "-c", _PARENT, str(tmp_path)], stdout=subprocess.PIPE,

@@ -93,6 +93,7 @@ def test_a_disk_that_fills_mid_run_stops_it_within_a_second_with_the_pumps_at_0(
     assert len(trips) == 1 and "No space left" in trips[0]["message"]
 
 
+@pytest.mark.slow
 def test_recorder_action_warn_records_the_failure_once_and_runs_on(tmp_path):
     with small_fs(tmp_path / "fs", 8) as fs:
         cfg = configmod.override(configmod.Config(), {"record.flush_s": 0.05,
@@ -202,6 +203,7 @@ def test_the_final_state_of_a_session_is_written_even_on_a_full_disk(tmp_path):
 # --------------------------------------------------------------------------- the commands
 
 
+@pytest.mark.slow
 @pytest.mark.realtime
 def test_rig_run_on_a_disk_that_fills_stops_with_one_line_and_no_traceback(tmp_path):
     with small_fs(tmp_path / "fs", 24) as fs:

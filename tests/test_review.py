@@ -255,6 +255,7 @@ def tune_session(tmp_path_factory):
     return _review_runs.tune_session(tmp_path_factory.mktemp("tune"))
 
 
+@pytest.mark.slow
 def test_review_of_a_tuning_session_has_every_experiment_on_its_own_rig_time(tune_session):
     from rig.recording.reader import load
 
@@ -279,6 +280,7 @@ def test_review_of_a_tuning_session_has_every_experiment_on_its_own_rig_time(tun
     assert all(e["rig_time_s"][1] == pytest.approx(900.0) for e in evaluation)
 
 
+@pytest.mark.slow
 def test_review_of_a_tuning_session_opens_on_table_2(tune_session):
     b = blueprint_values(tune_session["rrd"])
     assert b["TimePanelBlueprint:timeline"] == [["rig_time"]]
@@ -306,6 +308,7 @@ def test_review_of_a_tuning_session_opens_on_table_2(tune_session):
     assert {f"/ift/bars/{n}" for n in ("k", "T", "tau", "cost")} <= set(texts)
 
 
+@pytest.mark.slow
 def test_review_opens_on_a_chosen_experiment_and_refuses_an_unknown_one(tune_session,
                                                                         tmp_path, capsys):
     out = tmp_path / "ift.rrd"
@@ -406,6 +409,7 @@ def test_live_stream_reaches_a_viewer_and_survives_it_going_away(tmp_path):
                                 INDEX["t_s"]])
 
 
+@pytest.mark.slow
 def test_review_of_a_recording_cut_short_shows_what_was_saved(tmp_path, capsys):
     """A file whose end is missing (crash): review reads it up to its last complete chunk."""
     from rig.recording.reader import load
@@ -436,6 +440,7 @@ def rig_run(tmp_path_factory):
     return _review_runs.rig_run(tmp_path_factory.mktemp("run"))
 
 
+@pytest.mark.slow
 def test_a_real_rig_run_converts_with_one_message_per_period(rig_run, tmp_path):
     """End to end with the control loop: the MCAP import of `rig run` plots as the layout."""
     from rig.recording.reader import load
@@ -453,6 +458,7 @@ def test_a_real_rig_run_converts_with_one_message_per_period(rig_run, tmp_path):
     assert np.ptp(run.samples["level2_cm"]) > 0.5  # the loop really moved the tank
 
 
+@pytest.mark.slow
 def test_review_of_a_rig_run_is_the_run_on_rig_time_without_ift_panels(rig_run):
     from rig.recording.reader import load
 

@@ -182,6 +182,7 @@ def test_overrun_burst():
     assert res.columns["missed"][-1] == 3
 
 
+@pytest.mark.slow
 def test_link_loss_on_the_serial_device(tmp_path):
     board = TankDAQBoard(CoupledTanks.at_steady_state((0.0, 1.75)), lockstep_period_s=0.05)
     with SerialDevice(board, tmp_path) as dev:

@@ -227,6 +227,7 @@ def check_stream(rng: random.Random, stream: bytes, planted: list[tuple[int, byt
     return chance
 
 
+@pytest.mark.slow
 def test_fuzz_decoder_100k_strings():
     counts = {"strings": 0, "planted": 0, "chance_overlaps": 0}
 

@@ -180,6 +180,7 @@ def test_idle_line_discards_a_partial_frame(client, dev):
     assert dev.stats.idle_flushes >= 1
 
 
+@pytest.mark.slow
 def test_injected_drop_corrupt_late(client, board, dev):
     board.faults.drop_prob = 1.0
     assert client.req(sc.HELLO, 1) is None
@@ -197,6 +198,7 @@ def test_injected_drop_corrupt_late(client, board, dev):
     assert dev.stats.spoiled == 2
 
 
+@pytest.mark.slow
 def test_request_corruption_gives_nack_1_or_silence(board, tmp_path):
     with SerialDevice(board, link_dir=tmp_path, request_error_rate=0.1, seed=3) as d:
         c = Client(d.port)

@@ -235,6 +235,7 @@ def test_device_silent():
         os.close(slave)
 
 
+@pytest.mark.slow
 def test_pyserial_urls_work_and_an_echoing_line_is_diagnosed():
     """Any pyserial URL opens; loop:// echoes our own request, which is not an answer."""
     with pytest.raises(ProtocolError, match="answer to HELLO has type HELLO"):
@@ -286,6 +287,7 @@ def test_nack_codes_2_3_4(daq, board):
     assert [ev.data["code"] for ev in daq.poll_events() if ev.kind == "nack"] == [2, 3, 4]
 
 
+@pytest.mark.slow
 def test_nack_1_is_retried(daq, dev):
     """A request corrupted on its way to the device is answered NACK 1: retried at once."""
     dev.request_error_rate = 0.01
@@ -459,6 +461,7 @@ def test_a_stall_longer_than_max_stall_s_still_ends_the_exchange(fake, board):
 # The Done-when properties
 
 
+@pytest.mark.slow
 def test_corrupted_bytes_and_dropped_answers_never_reach_the_caller(board, tmp_path):
     """1 % of bytes corrupted both ways, 1 % of answers dropped: every reading returned is
     exactly one the board produced, every fault is counted. (That an exchange ends by its

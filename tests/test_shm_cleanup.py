@@ -35,6 +35,7 @@ def test_segment_names_carry_the_owner_pid():
     assert segments_of(os.getpid()) == []
 
 
+@pytest.mark.slow
 def test_a_group_sigkill_leaves_a_segment_that_the_next_start_removes(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "rig.cli", "run", "--design", "19.2,88.2,1.75",
                           "--duration", "600", "--realtime", "--out", str(tmp_path / "a")],

@@ -50,6 +50,7 @@ def check(capsys, tmp_path: Path, *argv: str) -> dict:
     return json.loads(cap.out)
 
 
+@pytest.mark.slow
 def test_serial_device_and_check_as_on_a_fresh_machine(tmp_path):
     with simdevice(tmp_path, "serial", "--start-at-op") as (proc, info):
         assert info["kind"] == "serial" and info["mode"] == "free-running"
@@ -73,6 +74,7 @@ def test_serial_device_and_check_as_on_a_fresh_machine(tmp_path):
     assert rc == 0 and "rig simdevice: stopped" in err
 
 
+@pytest.mark.slow
 def test_serial_faults_are_counted_and_sensor_faults_reported(capsys, tmp_path):
     with simdevice(tmp_path, "serial", "--corrupt", "0.1", "--drop", "0.1",
                    "--open-wire", "3", "--stuck", "4:1500") as (proc, info):
@@ -172,6 +174,7 @@ def test_serial_device_cpu_pins_its_threads(tmp_path):
         "rig simdevice: error: --cpu must be a core number or -1 (the last core), got -3"]
 
 
+@pytest.mark.slow
 def test_check_against_a_can_node_on_the_virtual_bus(capsys, tmp_path):
     # python-can's virtual bus lives in one process: the node runs here, as `rig simdevice can`
     # builds it, and rig check connects through the real CAN driver

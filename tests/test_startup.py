@@ -55,6 +55,7 @@ def assert_ran_clean(res, b: TankDAQBoard) -> None:
     assert "watchdog_cleared" not in [e["kind"] for e in res.events]
 
 
+@pytest.mark.slow
 def test_serial_slow_start_up_then_a_run(tmp_path):
     b = board()
     with SerialDevice(b, link_dir=tmp_path) as dev, \
@@ -72,6 +73,7 @@ def test_serial_slow_start_up_then_a_run(tmp_path):
         assert_ran_clean(run_loop(daq), b)
 
 
+@pytest.mark.slow
 def test_can_slow_start_up_then_a_run():
     ch = channel_name("startup")
     b = board()

@@ -97,6 +97,7 @@ def test_fault_mid_experiment_ends_session_safe_and_reported(tmp_path, fault):
     assert not [e for e in res["events"] if e["kind"] == "retry"]
 
 
+@pytest.mark.slow
 def test_identify_command(tmp_path):
     """rig identify: the identification plan alone (reach y0, step, fit)."""
     out = subprocess.run([sys.executable, "-m", "rig.cli", "identify", "--json", "--out",
@@ -313,6 +314,7 @@ class SilentAt(InjectAt):
             raise DeviceSilent("no answer within 5 ms (injected)")
 
 
+@pytest.mark.slow
 def test_transient_fault_is_retried_and_the_session_completes(tmp_path):
     cfg = short_cfg()
     daq = SimDAQ.from_config(cfg)

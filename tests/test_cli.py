@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from rig.cli.app import available_commands, main
+from rig.cli.app import COMMANDS, main
 
 # The commands the README documents, written out here so that the test does not take the
 # CLI's own registry as its oracle.
@@ -24,7 +24,7 @@ def test_help_lists_exactly_the_documented_commands(capsys):
     listed = {line.split()[0] for line in out.splitlines()
               if line.startswith("    ") and not line.startswith("     ")}
     assert listed == set(DOCUMENTED)
-    assert sorted(n for n, _ in available_commands()) == sorted(DOCUMENTED)
+    assert sorted(n for n, _ in COMMANDS) == sorted(DOCUMENTED)
 
 
 @pytest.mark.parametrize("name", DOCUMENTED)

@@ -94,11 +94,10 @@ def test_rig_command_rejects_bad_config_with_exit_2(tmp_path, text, key):
     cfgfile = tmp_path / "bad.toml"
     cfgfile.write_text(text)
     logs = tmp_path / "logs"
-    from rig.cli.app import available_commands
+    from rig.cli.app import COMMANDS
 
-    cmds = [n for n, _ in available_commands() if n in ("check", "tune", "run", "identify")]
-    if not cmds:
-        pytest.skip("no command that runs the rig is built yet")
+    cmds = [n for n, _ in COMMANDS if n in ("check", "tune", "run", "identify")]
+    assert sorted(cmds) == ["check", "identify", "run", "tune"]  # every command that runs the rig
     for cmd in cmds:
         r = subprocess.run([sys.executable, "-m", "rig.cli", cmd, "--config", str(cfgfile),
                             "--logs", str(logs)], capture_output=True, text=True, timeout=60,

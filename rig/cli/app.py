@@ -8,14 +8,14 @@ so that `rig --help` and quick commands start fast. A module defines:
     def add_arguments(p)           its options (use rig.cli.common helpers)
     def run(args) -> int           the work; return the exit code
 
-A subcommand whose module does not exist yet is simply not listed.
+Every command is listed in COMMANDS; a module that fails to import is a broken install,
+and says so.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import sys
 
 # Order is the order of `rig --help`.
@@ -34,10 +34,6 @@ COMMANDS: list[tuple[str, str]] = [
 EXIT_USAGE = 2
 
 
-def available_commands() -> list[tuple[str, str]]:
-    return [(n, m) for n, m in COMMANDS if importlib.util.find_spec(m) is not None]
-
-
 def build_parser() -> argparse.ArgumentParser:
     from rig import __version__
 
@@ -52,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"tankrig {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="CMD")
-    for name, modname in available_commands():
+    for name, modname in COMMANDS:
         mod = importlib.import_module(modname)
         p = sub.add_parser(name, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP),
                            formatter_class=argparse.RawDescriptionHelpFormatter)

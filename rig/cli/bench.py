@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 
 HELP = "measure loop timing, recorder throughput, design and IFT speed, link speed"
 DESCRIPTION = """Benchmarks print figures measured on this machine; they never fail on a slow one.
@@ -34,15 +33,11 @@ BENCHES = {
 }
 
 
-def _available() -> dict[str, str]:
-    return {n: m for n, m in BENCHES.items() if importlib.util.find_spec(m) is not None}
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from rig.cli.common import add_json_option
 
     sub = p.add_subparsers(dest="bench", metavar="NAME", required=True)
-    for name, modname in _available().items():
+    for name, modname in BENCHES.items():
         mod = importlib.import_module(modname)
         q = sub.add_parser(name, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP))
         mod.add_arguments(q)

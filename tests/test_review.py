@@ -8,6 +8,7 @@ import json
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import _review_runs
 import _screenshot
@@ -407,6 +408,39 @@ def test_live_stream_reaches_a_viewer_and_survives_it_going_away(tmp_path):
     t = _rig_time(sample_entities(live)[entity])
     assert np.allclose(t, block[decimate(block[:300, INDEX["t_s"]], 20.0, float("nan"))[0],
                                 INDEX["t_s"]])
+
+
+def test_review_without_a_run_opens_the_newest_recorded_session(tmp_path, capsys):
+    """The morning after: `rig review` alone is last night's session, by the stamp in its
+    name (file times are set newest-first the other way round, as a copied logs/ may have)."""
+    import os
+
+    logs = tmp_path / "logs"
+    for name, n in [("20261215T220000Z_tune", 30), ("20261216T060000Z_run", 20),
+                    ("20261214T220000Z_tune", 10)]:
+        with Recorder.start(logs / name, "run", cfg=Config()) as rec:
+            for r in rows(n).tolist():
+                rec.push(r)
+    (logs / "20261216T070000Z_check").mkdir()  # newer, but nothing recorded in it
+    (logs / "mine").mkdir()  # a directory the user made, not a session
+    (logs / "mine" / "x.mcap").write_bytes((logs / "20261214T220000Z_tune" / "run.mcap")
+                                            .read_bytes())
+    for k, name in enumerate(["20261216T060000Z_run", "20261215T220000Z_tune",
+                              "20261214T220000Z_tune", "mine"]):
+        os.utime(logs / name / os.listdir(logs / name)[0], (1e9 + k, 1e9 + k))
+    out = tmp_path / "newest.rrd"
+    assert main(["review", "--logs", str(logs), "--save", str(out), "--json"]) == 0
+    captured = capsys.readouterr()
+    result = json.loads(captured.out)
+    assert Path(result["run"]).name == "20261216T060000Z_run" and result["samples"] == 20
+    assert "20261216T060000Z_run" in captured.err  # it says which one it opened
+    assert sample_rows_in_rrd(out, blueprint.sample_entity(0)) == 20
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["review", "--logs", str(empty), "--json"]) == 2
+    (line,) = [x for x in capsys.readouterr().err.splitlines() if x.strip()]
+    assert "no recorded run" in line and "give RUN" in line
+
 
 
 @pytest.mark.slow

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ it opens on: both designs through the evaluation profile on one time axis with t
 windows marked, the figures beside the paper's, and the IFT history (each parameter's
 distance from its final value per iteration, the cost on a log scale).
 
+  rig review                                         the newest recorded session in logs/
   rig review logs/20261213T220000Z_tune              every .mcap of the session, in order
   rig review logs/.../run.mcap --save run.rrd        write data + blueprint, open nothing
 
@@ -35,7 +37,11 @@ EVALUATION = re.compile(r"^evaluate/(original|tuned)(/quiet)?$")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from rig.cli.common import add_json_option
 
-    p.add_argument("run", metavar="RUN", help="session directory or .mcap file")
+    p.add_argument("run", metavar="RUN", nargs="?",
+                   help="session directory or .mcap file (default: the newest recorded "
+                   "session under --logs)")
+    p.add_argument("--logs", metavar="DIR", help="where to look for the newest session "
+                   "when RUN is not given (default: logs/)")
     p.add_argument("--save", metavar="FILE.rrd",
                    help="write an .rrd with the data and the blueprint instead of opening a viewer")
     p.add_argument("--open", metavar="NAME", default="",
@@ -248,7 +254,11 @@ def write_review(run_path: str | Path, save: str | Path | None, open_on: str = "
 
 def run(args: argparse.Namespace) -> int:
     from rig.cli.common import emit
+    from rig.sequencer.rundir import newest_recorded
 
+    if args.run is None:
+        args.run = newest_recorded(args.logs)
+        print(f"rig review: the newest recorded session, {args.run}", file=sys.stderr)
     result = write_review(args.run, args.save, args.open)
     where = f"saved to {result['saved']}" if result["saved"] else "sent to the Rerun viewer"
     text = (f"{result['run']}: {result['samples']} samples, {result['events']} events, "

@@ -6,6 +6,7 @@ half-written result, state or config behind.
 
 from __future__ import annotations
 
+import re
 import shutil
 import time
 from dataclasses import dataclass
@@ -61,6 +62,25 @@ def _check_out(d: Path, overwrite: bool) -> None:
             shown = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
             raise RigError(f"--out {d}: not empty ({shown}); choose a new directory, or pass "
                            "--overwrite to write over what is there")
+
+
+STAMPED = re.compile(r"^\d{8}T\d{6}Z_")  # the names RunDir.create gives under logs/
+
+
+def newest_recorded(root: str | Path | None = None) -> Path:
+    """The newest session directory under logs/ (or root) that holds a recording. By the
+    UTC stamp in its name, not the file times: a logs/ copied from the rig keeps its names
+    but seldom its times."""
+    root = Path(root) if root is not None else DEFAULT_ROOT
+    try:
+        dirs = [d for d in root.iterdir() if STAMPED.match(d.name) and d.is_dir()
+                and any(d.glob("*.mcap"))]
+    except OSError as e:
+        raise RigError(f"{root}: cannot list recorded runs ({e.strerror}); give RUN, or "
+                       "--logs DIR") from None
+    if not dirs:
+        raise RigError(f"{root}: no recorded run there; give RUN, or --logs DIR")
+    return max(dirs, key=lambda d: d.name)
 
 
 def utc_stamp(t: float | None = None) -> str:

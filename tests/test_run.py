@@ -59,7 +59,6 @@ def test_run_with_a_controller_file_in_virtual_time(tmp_path, capsys):
 
 
 def test_run_with_a_model_designs_mude(tmp_path, capsys):
-    pytest.importorskip("rig.control.design")
     rc, out = run_json(capsys, "--design", "21.4984,102.8139,1.1", "--duration", "30",
                        "--logs", str(tmp_path))
     assert rc == 0 and out["completed"]
@@ -69,7 +68,15 @@ def test_run_with_a_model_designs_mude(tmp_path, capsys):
 
 def test_run_errors_are_one_line_exit_2(tmp_path, capsys):
     assert main(["run", "--logs", str(tmp_path)]) == 2
-    assert "--controller FILE" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--controller FILE" in err and "newest" not in err  # no rig tune there yet
+    for stamp in ("20261216T060000Z", "20261215T220000Z"):  # the newest by name, named
+        (tmp_path / f"{stamp}_tune").mkdir()
+        controller_file.save(tmp_path / f"{stamp}_tune" / "controller.toml",
+                             controller_file.ControllerFile(TUNED, 1.75, 14.0))
+    assert main(["run", "--logs", str(tmp_path)]) == 2
+    (line,) = [x for x in capsys.readouterr().err.splitlines() if x.strip()]
+    assert line.endswith(f"--controller {tmp_path / '20261216T060000Z_tune' / 'controller.toml'}")
     bad = tmp_path / "c.toml"
     bad.write_text("[mude]\nk = 1\n")
     assert main(["run", "--controller", str(bad), "--logs", str(tmp_path)]) == 2

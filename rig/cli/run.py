@@ -7,6 +7,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -74,10 +75,8 @@ def _controller(args, cfg: Config):
                            f"but loop.period_s = {h} s (use --set loop.period_s={cf.design.h})")
         return cf.design, cf.u0, cf.y0, {"controller_file": str(args.controller), **cf.info}
     if args.design:
-        try:
-            from rig.control import design as designmod
-        except ImportError as e:
-            raise RigError(f"--design needs rig.control.design ({e})") from None
+        from rig.control import design as designmod
+
         k, T, tau = args.design
         c = cfg.controller
         try:
@@ -86,7 +85,22 @@ def _controller(args, cfg: Config):
             raise RigError(f"--design {k},{T},{tau}: {e}") from None
         analysis = an.to_dict() if hasattr(an, "to_dict") else {}
         return d, cfg.operating_point.u0_v, cfg.operating_point.y0_cm, {"design": analysis}
-    raise RigError("give the controller: --controller FILE (from rig tune) or --design k,T,tau")
+    raise RigError("give the controller: --controller FILE (from rig tune) or --design "
+                   "k,T,tau" + _newest_controller_hint(getattr(args, "logs", None)))
+
+
+def _newest_controller_hint(logs) -> str:
+    """Where the newest `rig tune` left its controller, as a hint: the rig does not pick a
+    controller for the pumps by itself."""
+    from rig.sequencer.rundir import DEFAULT_ROOT, STAMPED
+
+    root = Path(logs) if logs else DEFAULT_ROOT
+    try:
+        found = sorted(d / "controller.toml" for d in root.iterdir()
+                       if STAMPED.match(d.name) and (d / "controller.toml").is_file())
+    except OSError:
+        return ""
+    return f"; the newest from rig tune: --controller {found[-1]}" if found else ""
 
 
 def _stability(args, cfg: Config, design) -> tuple[dict, str | None]:

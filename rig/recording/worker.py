@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import select
+import signal
 import sys
 import time
 from typing import Any
@@ -241,6 +242,11 @@ def run(spec: dict, cmd_fd: int) -> dict:
 
 
 def main() -> int:
+    # Ctrl-C in a terminal signals the whole process group. The control process handles it
+    # (safe state, state file) and then closes the recording; were this process to die of
+    # it first, the file would end without its summary and index, and a traceback would
+    # land on the user's terminal. It still ends when its parent goes (end of its stdin).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     fd = sys.stdin.fileno()
     # The spec line carries the config file as an attachment (megabytes, if it is mostly
     # comments): read it in large pieces. The parent sends nothing more before "ready", so

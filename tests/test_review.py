@@ -443,6 +443,23 @@ def test_review_without_a_run_opens_the_newest_recorded_session(tmp_path, capsys
 
 
 
+def test_review_of_what_is_not_a_recording_is_one_line_exit_2(tmp_path, capsys):
+    """A file that is not MCAP, or a recording cut before its first chunk (a crash in its
+    first second): one line that says which, exit 2, no traceback."""
+    with Recorder.start(tmp_path / "s", "run", cfg=Config()) as rec:
+        for r in rows(50).tolist():
+            rec.push(r)
+    whole = (tmp_path / "s" / "run.mcap").read_bytes()
+    (tmp_path / "early.mcap").write_bytes(whole[:64])  # the header, no chunk yet
+    (tmp_path / "config.toml").write_text("[loop]\nperiod_s = 0.1\n")
+    for name, says in [("early.mcap", "no complete sample"), ("config.toml", "not an MCAP")]:
+        assert main(["review", str(tmp_path / name), "--save", str(tmp_path / "x.rrd")]) == 2
+        (line,) = [x for x in capsys.readouterr().err.splitlines() if x.strip()]
+        assert name in line and says in line
+    assert not (tmp_path / "x.rrd").exists()
+
+
+
 @pytest.mark.slow
 def test_review_of_a_recording_cut_short_shows_what_was_saved(tmp_path, capsys):
     """A file whose end is missing (crash): review reads it up to its last complete chunk."""

@@ -203,6 +203,9 @@ def write_review(run_path: str | Path, save: str | Path | None, open_on: str = "
     path = Path(run_path)
     files = reader.mcap_files(path)
     run = reader.load(path)
+    if not len(run.samples):
+        raise RigError(f"{path}: no complete sample recorded (the recording was cut short "
+                       "before its first chunk reached the disk)")
     session = session_of(path)
     p = plan(run, session, path.stem, open_on)
     if open_on and open_on not in p.names.values():

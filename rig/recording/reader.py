@@ -69,6 +69,9 @@ class Run:
         return sorted({int(x) for x in e[np.isfinite(e)]})
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first bytes of every MCAP file
+
+
 def mcap_files(path: str | Path) -> list[Path]:
     """The .mcap files of a session directory (by name, which is their order), or [file]."""
     p = Path(path)
@@ -78,6 +81,14 @@ def mcap_files(path: str | Path) -> list[Path]:
             raise RigError(f"{p}: no .mcap recording in this directory")
         return files
     if p.is_file():
+        try:
+            with open(p, "rb") as f:
+                head = f.read(len(MCAP_MAGIC))
+        except OSError as e:
+            raise RigError(f"{p}: cannot read it ({e.strerror})") from None
+        if not MCAP_MAGIC.startswith(head):  # (a shorter head: a file cut at its start)
+            raise RigError(f"{p}: not an MCAP recording; give a session directory or an "
+                           ".mcap file")
         return [p]
     raise RigError(f"{p}: no such session directory or .mcap file")
 

@@ -51,6 +51,8 @@ def split(block: np.ndarray, h: float) -> list[Experiment]:
 
     Consecutive runs with the same experiment index make one experiment; h (the loop's
     period) is the length of a run's last period, which it still occupies."""
+    if len(block) == 0:  # a recording cut short before its first complete chunk
+        return []
     t = block[:, INDEX["t_s"]]
     exp = np.nan_to_num(block[:, INDEX["experiment"]], nan=-1.0)
     starts = run_starts(t, exp)

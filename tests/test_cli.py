@@ -42,6 +42,22 @@ def test_no_command_prints_usage_and_exits_2(capsys):
     assert "usage" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv, command, says", [
+    (["run", "--duraton", "60"], "rig run", "unrecognized arguments: --duraton 60"),
+    (["run", "--design", "1,2"], "rig run", "three positive numbers"),
+    (["simdevice", "serial", "--duration", "-5"], "rig simdevice", "positive number"),
+    (["nosuch"], "rig", "invalid choice: 'nosuch'"),
+])
+def test_a_usage_error_is_one_line_naming_the_command_and_its_help(argv, command, says,
+                                                                    capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"{command}: error: ") and says in line
+    assert line.endswith(f"(see {command} --help)")
+
+
 def test_console_script_starts():
     r = subprocess.run([sys.executable, "-m", "rig.cli", "--version"], capture_output=True,
                        text=True, timeout=60)

@@ -34,10 +34,18 @@ COMMANDS: list[tuple[str, str]] = [
 EXIT_USAGE = 2
 
 
+class OneLineErrors(argparse.ArgumentParser):
+    """A usage error is one line that names the command and where its help is, not the
+    usage block (a dozen lines for the bigger commands) with the error under it."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from rig import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrors(
         prog="rig",
         description=(
             "tankrig: drive the coupled-tanks bench, tune its MUDE controller by IFT, "
@@ -53,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP),
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         mod.add_arguments(p)
-        p.set_defaults(_module=mod)
+        p.set_defaults(_module=mod, _parser=p)
     return parser
 
 
@@ -63,7 +71,9 @@ def main(argv: list[str] | None = None) -> int:
     from rig.errors import RigError
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # a misspelt option: said by the command it was given to, not by `rig`
+        getattr(args, "_parser", parser).error(f"unrecognized arguments: {' '.join(extra)}")
     if not getattr(args, "command", None):
         parser.print_help(sys.stderr)
         return EXIT_USAGE

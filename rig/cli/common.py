@@ -151,6 +151,19 @@ def emit(args: argparse.Namespace, result: dict, text: str | None = None) -> Non
         print(text)
 
 
+def positive_number(text: str) -> float:
+    """A finite number > 0 (argparse type)."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
 def parse_triple(text: str, what: str = "k,T,tau") -> tuple[float, float, float]:
     """Parse 'k,T,tau' into three positive floats (argparse type)."""
     try:

@@ -42,15 +42,15 @@ Example, two terminals:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from rig.cli.common import add_config_options, add_json_option
+    from rig.cli.common import add_config_options, add_json_option, positive_number
 
     p.add_argument("kind", choices=("serial", "can", "modbus"), help="which device to simulate")
     g = p.add_argument_group("timing")
     g.add_argument("--lockstep", action="store_true",
                    help="advance the plant one period per request (default: free-running)")
-    g.add_argument("--period", type=float, metavar="S",
+    g.add_argument("--period", type=positive_number, metavar="S",
                    help="lock-step period (default: loop.period_s of the config)")
-    g.add_argument("--duration", type=float, metavar="S",
+    g.add_argument("--duration", type=positive_number, metavar="S",
                    help="stop after this long (default: run until interrupted)")
     g.add_argument("--priority", type=int, default=0, metavar="N",
                    help="run the device SCHED_FIFO N when allowed (a real board answers on its "
@@ -325,7 +325,8 @@ def _announce(args: argparse.Namespace, info: dict, mode: str, period: float) ->
           f"{period:g} s) on {where}",
           "connect with: rig check " + " ".join(info["connect"]),
           *([info["note"]] if info.get("note") else []),
-          "running until interrupted (Ctrl-C)")
+          f"running for {args.duration:g} s (Ctrl-C stops it sooner)" if args.duration
+          else "running until interrupted (Ctrl-C)")
 
 
 def _serve(args: argparse.Namespace, stop, unplug) -> None:

@@ -35,7 +35,8 @@ directory holds the MCAP recording (run.mcap) and result.json. Exit code 0 when 
 completed, 1 when it stopped early (safety trip, a recording that failed, Ctrl-C), 2 for a
 usage error.
 
-Example (the paper's evaluation):
+Example (from the tanks' start-up: set-point steps 15 -> 18 -> 15 cm and a 1 V load on
+pump 1 from t = 400 s; `rig tune`'s own evaluation starts at the operating point):
   rig run --design 19.207,88.24,1.7452 --setpoint-profile 0:15,100:18,700:15 \\
           --disturbance-profile 0:0,400:1 --duration 900
 """

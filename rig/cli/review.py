@@ -250,7 +250,8 @@ def write_review(run_path: str | Path, save: str | Path | None, open_on: str = "
             "ift_iterations": len(run.ift), "truncated": [str(f) for f in run.truncated],
             "experiments": [{"experiment": e.index, "name": p.names[e.index],
                              "samples": e.stop - e.start,
-                             "rig_time_s": [float(e.rig_time_s[0]), float(e.rig_time_s[-1])]}
+                             "rig_time_s": [round(float(e.rig_time_s[0]), 6),
+                                            round(float(e.rig_time_s[-1]), 6)]}
                             for e in p.exps],
             "table2": {d: p.names[i] for d, i in p.table2_runs.items()} or None}
 

@@ -152,3 +152,23 @@ def test_two_point_and_stats_helpers():
     assert st["noise_counts"][1] == 0.0
     assert st["noise_counts"][2] == pytest.approx(0.5, abs=0.02)
     assert st["levels_counts"][0] == pytest.approx(410 + 24.5)
+
+
+@pytest.mark.parametrize("jog, words", [(("3", "3.0"), "pump must be 1..2, got 3"),
+                                        (("2", "99"), "99.0 V is outside 0..12.0 V")])
+def test_a_bad_jog_is_refused_before_the_device_or_a_session(capsys, tmp_path, jog, words):
+    rc = main(["check", "--jog", *jog, "--logs", str(tmp_path / "logs"), *FAST])
+    cap = capsys.readouterr()
+    lines = [ln for ln in cap.err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and words in lines[0], cap.err
+    assert "device:" not in cap.out  # the device was not opened
+    assert not (tmp_path / "logs").exists()
+
+
+def test_an_unreachable_device_leaves_no_session_directory(capsys, tmp_path):
+    port = tmp_path / "no-such-port"
+    rc = main(["check", "--backend", "serial", "--port", str(port), "--logs",
+               str(tmp_path / "logs")])
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and str(port) in lines[0], lines
+    assert not (tmp_path / "logs").exists()

@@ -200,11 +200,8 @@ def _jog(daq, reader: _Reader, cfg: Config, cal, pump: int, volts: float, second
     from rig.errors import RigError
 
     n_ao = daq.describe().n_ao
-    if not 1 <= pump <= n_ao:
+    if not 1 <= pump <= n_ao:  # a device with fewer outputs than the config has pumps
         raise RigError(f"--jog: pump must be 1..{n_ao}, got {pump}")
-    vmax = cfg.safety.pump_max_v[pump - 1]
-    if not 0.0 <= volts <= vmax:
-        raise RigError(f"--jog: {volts} V is outside 0..{vmax} V (safety.pump_max_v[{pump - 1}])")
     high = cfg.safety.level_high_cm
     volts_v = [0.0] * n_ao
     volts_v[pump - 1] = volts
@@ -251,6 +248,19 @@ def _jog(daq, reader: _Reader, cfg: Config, cal, pump: int, volts: float, second
             "ran_s": len(run) * reader.period_s, "stopped": why["stopped"],
             "levels_before_cm": lv0, "levels_after_cm": lv1,
             "change_cm": [b - a for a, b in zip(lv0, lv1, strict=True)]}
+
+
+def _check_jog(cfg: Config, pump: int, volts: float) -> None:
+    """--jog PUMP VOLTS within the config's pumps and their limits (before the rig is
+    opened)."""
+    from rig.errors import RigError
+
+    limits = cfg.safety.pump_max_v
+    if not 1 <= pump <= len(limits):
+        raise RigError(f"--jog: pump must be 1..{len(limits)}, got {pump}")
+    vmax = limits[pump - 1]
+    if not 0.0 <= volts <= vmax:
+        raise RigError(f"--jog: {volts} V is outside 0..{vmax} V (safety.pump_max_v[{pump - 1}])")
 
 
 def _calibrate(args, daq, reader: _Reader, cfg: Config, cal, tank: int, human) -> dict:
@@ -355,17 +365,23 @@ def run(args: argparse.Namespace) -> int:
                            ) from None
         if args.jog_s <= 0:
             raise RigError(f"--for must be > 0, got {args.jog_s}")
+        _check_jog(cfg, *jog)
     if args.points and not args.calibrate:
         raise RigError("--points goes with --calibrate TANK")
-    session = create_session(args, cfg, "check")
 
     def say(*lines: str) -> None:
         human(args, *lines)
 
     cal = Calibration.from_config(cfg.calibration)
     daq = daq_from_config(cfg, realtime=True)
+    daq.open()  # first, as rig run does: an unreachable device leaves no session directory
+    try:
+        session = create_session(args, cfg, "check")
+    except BaseException:
+        daq.close()
+        raise
     result: dict = {"session": str(session.dir), "backend": cfg.daq.backend}
-    with daq:
+    with daq:  # (already open: closed however the check ends)
         info = daq.describe()
         result["device"] = _device_dict(daq, info)
         say(_device_text(result["device"]))

@@ -298,3 +298,30 @@ def test_rig_design_errors_are_one_line_exit_2(capsys):
     assert main(["design", "--k", "1", "--T", "1", "--tau", "0.001", "--method",
                  "correlation"]) == 2
     assert "exact method" in capsys.readouterr().err
+
+
+def test_rig_design_unstable_beta_has_no_margin_or_nominal_iae(capsys):
+    argv = ["--k", "1", "--T", "1", "--tau", "1", "--beta", "100"]
+    out = _cli_json(capsys, *argv)
+    assert out["stable"] is False and out["rs_margin"] is None and out["iae_sp"] is None
+    assert main(["design", *argv]) == 0
+    text = capsys.readouterr().out
+    lines = {ln.split()[0]: ln for ln in text.splitlines()}
+    assert lines["stable"].split()[1] == "no"
+    assert lines["rs_margin"] == "rs_margin  n/a (nominally unstable)"
+    assert lines["iae_sp"] == "iae_sp     n/a (nominally unstable)"
+    # a stable design still gets both
+    argv[-1] = "1.1"
+    assert main(["design", *argv]) == 0
+    text = capsys.readouterr().out
+    assert "n/a" not in text and "iae_sp     2.0000" in text
+
+
+def test_refusal_of_an_unstable_loop_quotes_no_robust_margin():
+    an = dz.analyse(1, 1, 1, 100)
+    assert not an.stable and an.rs_margin > 0  # the filter alone would pass
+    why = dz.refusal(an)
+    assert "UNSTABLE" in why and "no robust-stability margin applies" in why
+    assert "rs_margin" not in why and f"{an.rs_margin:+.4f}" not in why
+    stable = dz.analyse(1, 1, 0.3, 0.5)
+    assert stable.stable and f"{stable.rs_margin:+.4f}" in dz.refusal(stable, 0.0)

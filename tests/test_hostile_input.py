@@ -55,7 +55,7 @@ CASES = [
     (["run", *DESIGN, "--setpoint-profile", "0:15,1e300:16"], ["too long"]),
     (["run", *DESIGN, "--setpoint-profile", "0:29"], ["level limits"]),
     (["run", *DESIGN, "--disturbance-profile", "0:0,10:50"], ["pump_max_v"]),
-    (["run", "--controller", "{d}/unstable.toml"], ["UNSTABLE", "rs_margin", "--force"]),
+    (["run", "--controller", "{d}/unstable.toml"], ["UNSTABLE", "no robust-stability", "--force"]),
     (["run", "--controller", "{d}/tiny_tau.toml"], ["robust-stability margin -0.25"]),
     (["run", "--controller", "{d}/binary.toml"], ["binary.toml", "not UTF-8"]),
     (["run", "--controller", "{d}/nested.toml"], ["nested.toml"]),

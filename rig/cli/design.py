@@ -10,7 +10,8 @@ DESCRIPTION = """Design the MUDE controller for the nominal model k e^{-tau s}/(
 paper's rule (lambda = 1, Tm = tau, beta from the robustness target Mst) and analyse it:
 the Mst actually achieved, nominal stability (Nyquist, exact delays), the robust-stability
 margin against wI(s) = (s + 0.2)/(0.5 s + 1) (> 0: satisfied), and the nominal IAE of a unit
-set-point step (iae_sp) and of a unit input-disturbance step (iae_ld).
+set-point step (iae_sp) and of a unit input-disturbance step (iae_ld). Both the margin and
+iae_sp presuppose a stable nominal loop: for an unstable one they are n/a (JSON null).
 
   --method exact        beta by root search on the exact Mst (default)
   --method correlation  beta from the project's fitted correlation (2.0 <= Mst <= 2.5)
@@ -21,6 +22,9 @@ Example:  rig design --k 19.207 --T 88.24 --tau 1.7452 --json
 
 KEYS = ("rho", "beta", "Tm", "Tf", "Ke", "Q", "mst", "stable", "rs_margin", "iae_sp", "iae_ld",
         "method")
+
+
+UNSTABLE = "n/a (nominally unstable)"
 
 
 def _positive(text: str) -> float:
@@ -85,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
     for key in ("mst", "iae_ld"):
         if math.isinf(result[key]):
             result[key] = None
+    if not an.stable:  # robust stability and the nominal IAE presuppose a stable nominal loop
+        result["rs_margin"] = result["iae_sp"] = None
     if paper is not None:
         result["paper"] = paper
     lines = [
@@ -95,11 +101,12 @@ def run(args: argparse.Namespace) -> int:
         f"Ke         {an.Ke:.6g} 1/s   Q = {an.Q:.6g} V/cm",
         f"Mst        {_fmt(an.mst)}" + ("" if an.stable else "  (nominal loop UNSTABLE)"),
         f"stable     {'yes' if an.stable else 'no'}",
-        f"rs_margin  {an.rs_margin:+.4f}  ("
-        + ("|Gf e^-jw tau| < 1/|wI| at every w" if an.rs_margin > 0 else
-           "fails |Gf| < 1/|wI| near "
-           f"{dz.rs_worst_frequency(tau, args.lam):.3g} rad/s") + ")",
-        f"iae_sp     {an.iae_sp:.4f}  (unit set-point step)",
+        "rs_margin  " + (f"{an.rs_margin:+.4f}  ("
+                         + ("|Gf e^-jw tau| < 1/|wI| at every w" if an.rs_margin > 0 else
+                            "fails |Gf| < 1/|wI| near "
+                            f"{dz.rs_worst_frequency(tau, args.lam):.3g} rad/s") + ")"
+                         if an.stable else UNSTABLE),
+        "iae_sp     " + (f"{an.iae_sp:.4f}  (unit set-point step)" if an.stable else UNSTABLE),
         f"iae_ld     {_fmt(an.iae_ld)}  (unit input-disturbance step)",
     ]
     if paper is not None:

@@ -27,7 +27,7 @@ CPU allows) unless --realtime; other backends always run in real time.
 
 Before anything runs, the controller goes through the analysis of `rig design`: a nominal
 loop that is unstable, or a robust-stability margin below [tuning] min_rs_margin, is refused
-(exit 2, the margin in the message); --force runs it anyway and records that as an event.
+(exit 2, the reason in the message); --force runs it anyway and records that as an event.
 Set-points must lie inside the safety level limits; a run may span at most 7 days.
 
 Output: IAE per window between profile changes, loop timing, safety events; the session

@@ -543,8 +543,9 @@ def refusal(an: Analysis, min_rs_margin: float = 0.0) -> str | None:
     this of every controller before it runs; `rig design` reports the same analysis."""
     if not an.stable:
         limit = critical_beta(an.rho)
+        # robust stability presupposes nominal stability: no margin to quote
         return (f"the nominal loop is UNSTABLE (beta = {an.beta:.6g}, stability limit "
-                f"{limit:.6g} for rho = {an.rho:.4g}); rs_margin {an.rs_margin:+.4f}")
+                f"{limit:.6g} for rho = {an.rho:.4g}), so no robust-stability margin applies")
     if an.rs_margin < min_rs_margin:
         return (f"the robust-stability margin {an.rs_margin:+.4f} is below "
                 f"tuning.min_rs_margin ({min_rs_margin:g}): Tf = lam tau = {an.Tf:.4g} s lets "

@@ -340,3 +340,88 @@ def test_repeated_transient_faults_end_the_session_safe(tmp_path):
     assert not res["completed"] and res["status"] == "failed"
     assert "2 attempts failed" in res["reason"] and "DeviceSilent" in res["reason"]
     assert daq.board.applied == [0, 0] and daq.board.latched & Status.ESTOP
+
+
+# ---------------------------------------------------------------------------- the command
+
+
+def _one_line_exit_2(rc: int, err: str, *words: str) -> None:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1, (rc, err)
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("n", ["0", "-1"])
+def test_bad_iterations_are_refused_before_a_session_directory_exists(tmp_path, capsys,
+                                                                      monkeypatch, n):
+    from rig.cli.app import main
+
+    monkeypatch.chdir(tmp_path)  # no rig.toml: the built-in simulated rig
+    logs = tmp_path / "logs"
+    rc = main(["tune", "--iterations", n, "--logs", str(logs)])
+    _one_line_exit_2(rc, capsys.readouterr().err, f"--iterations {n}", ">= 1")
+    assert not logs.exists() or not list(logs.iterdir())
+
+
+def test_an_unreachable_device_leaves_no_session_directory(tmp_path, capsys, monkeypatch):
+    from rig.cli.app import main
+
+    monkeypatch.chdir(tmp_path)
+    logs, port = tmp_path / "logs", tmp_path / "no-such-port"
+    rc = main(["tune", "--backend", "serial", "--port", str(port), "--logs", str(logs)])
+    _one_line_exit_2(rc, capsys.readouterr().err, str(port))
+    assert not logs.exists() or not list(logs.iterdir())
+
+
+def test_remove_unstarted_keeps_a_directory_with_more_than_the_config(tmp_path):
+    from rig.sequencer.rundir import RunDir, remove_unstarted
+
+    cfg = config.Config()
+    bare = RunDir.create(cfg, "tune", out=tmp_path / "bare", config_text="# source\n")
+    assert remove_unstarted(bare.dir) and not bare.dir.exists()
+    worked = RunDir.create(cfg, "tune", out=tmp_path / "worked")
+    (worked.dir / "state.json").write_text("{}")
+    assert not remove_unstarted(worked.dir)
+    assert sorted(p.name for p in worked.dir.iterdir()) == ["config.toml", "state.json"]
+
+
+def _summary(rig_time_s: dict) -> dict:
+    return {"session": "logs/x_tune", "completed": False, "status": "interrupted",
+            "reason": "interrupted (Ctrl-C)", "rig_time_s": rig_time_s}
+
+
+@pytest.mark.parametrize("to_controller", [None, math.nan])
+def test_summary_leaves_out_the_controller_time_when_not_known(to_controller):
+    from rig.cli.tune import summary_text
+
+    rt = {"total": 1200.0, "identify": 1200.0, "ift": 0.0, "evaluate": 0.0}
+    if to_controller is not None:
+        rt["to_controller"] = to_controller
+    text = summary_text(_summary(rt))
+    (line,) = [x for x in text.splitlines() if x.startswith("rig time")]
+    assert line == "rig time     20 min: identify 20, IFT 0, evaluate 0"
+    text = summary_text(_summary({**rt, "to_controller": 1620.0}))
+    assert "; controller.toml after 27 min" in text
+
+
+@pytest.mark.slow
+def test_resuming_a_completed_session_runs_nothing_and_rewrites_nothing(tmp_path, capsys,
+                                                                        monkeypatch):
+    from rig.cli.app import main
+
+    monkeypatch.chdir(tmp_path)
+    d = tmp_path / "s"
+    sets = [x for k, v in SHORT.items() for x in ("--set", f"{k}={v}")]
+    assert main(["tune", "--quiet", *sets, "--out", str(d)]) == 0
+    first = capsys.readouterr().out
+    names = ("controller.toml", "result.json", "report.md", "table2.png", "state.json")
+    before = {n: ((d / n).read_bytes(), (d / n).stat().st_ino) for n in names}
+    mcaps = sorted(p.name for p in d.glob("*.mcap"))
+    assert main(["tune", "--resume", str(d), "--quiet"]) == 0
+    cap = capsys.readouterr()
+    assert cap.err.strip() == (f"rig tune: {d}: already completed; nothing to run (its "
+                               "report stands as written)")
+    assert cap.out == first  # the same summary
+    assert {n: ((d / n).read_bytes(), (d / n).stat().st_ino) for n in names} == before
+    assert sorted(p.name for p in d.glob("*.mcap")) == mcaps  # no new recording

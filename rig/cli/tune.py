@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,13 +108,30 @@ def run_session(cfg: Config, session_dir: str | Path, options: SessionOptions | 
     store = StateStore(d)
     state, rule = _start_state(cfg, d, store, o)
     if o.resume and state.status == "completed":
-        return report.write(d, cfg, state) if o.command == "tune" else {"state": state}
+        return _completed_result(d, cfg, state) if o.command == "tune" else {"state": state}
     plans.Rig.from_config(cfg)  # config checks before the rig is touched
     daq = inj.daq if inj.daq is not None else daq_from_config(cfg, realtime=not o.virtual)
     _run_plan(cfg, d, store, state, rule, daq, o, inj)
     if o.command != "tune":
         return {"state": state}
     return report.write(d, cfg, state)
+
+
+def _completed_result(d: Path, cfg: Config, state: Any) -> dict:
+    """The result of a completed session resumed: nothing runs, and the report written when
+    it completed stands as it is (written again only when a file of it is missing)."""
+    import json
+
+    from rig.sequencer import report
+
+    try:
+        files = json.loads((d / "result.json").read_text(encoding="utf-8"))["files"]
+        complete = all((d / f).is_file() for f in files.values())
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        complete = False
+    if not complete:
+        return report.write(d, cfg, state)
+    return {**report.build_result(d, state), "files": files}
 
 
 def _start_state(cfg: Config, d: Path, store: Any, o: SessionOptions):
@@ -315,17 +333,20 @@ def summary_text(result: dict) -> str:
     rt = result.get("rig_time_s")
     if rt:
         m = {k: v / 60 for k, v in rt.items() if isinstance(v, int | float)}
+        # a session that ended before its designs has no time to controller.toml to tell
+        tc = m.get("to_controller", math.nan)
         lines.append(f"rig time     {m['total']:.0f} min: identify {m['identify']:.0f}, IFT "
-                     f"{m['ift']:.0f}, evaluate {m['evaluate']:.0f}; controller.toml after "
-                     f"{m['to_controller']:.0f} min")
+                     f"{m['ift']:.0f}, evaluate {m['evaluate']:.0f}"
+                     + (f"; controller.toml after {tc:.0f} min" if math.isfinite(tc) else ""))
     lines.append(f"report: {Path(result['session']) / 'report.md'}")
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
+    from drivers.base import DAQError
     from rig.cli.common import config_source_text, create_session, emit, resolve_config
     from rig.errors import RigError
-    from rig.sequencer.rundir import RunDir
+    from rig.sequencer.rundir import RunDir, remove_unstarted
     from rig.sequencer.state import StateStore
 
     if args.resume:
@@ -338,18 +359,31 @@ def run(args: argparse.Namespace) -> int:
         cfg = resolve_config(args)
         text = config_source_text(args)
     virtual = not args.realtime and (cfg.daq.backend == "sim" or args.lockstep)
+    created = False
     if not args.resume:
         if args.out and StateStore(args.out).exists():  # before anything is written there
             raise RigError(f"{args.out}: already holds a tuning session; continue it with "
                            f"rig tune --resume {args.out}")
+        _rule(cfg, args.iterations)  # a bad --iterations is refused before a directory exists
         from rig.sequencer.plans import estimate_s
 
-        n = cfg.tuning.iterations if args.iterations is None else max(0, args.iterations)
+        n = cfg.tuning.iterations if args.iterations is None else args.iterations
+        created = not (args.out and Path(args.out).exists())
         session = create_session(args, cfg, "tune", run_s=sum(estimate_s(cfg, n).values()))
+    else:
+        store = StateStore(session.dir)
+        if store.exists() and store.load().status == "completed":
+            print(f"rig tune: {args.resume}: already completed; nothing to run (its report "
+                  "stands as written)", file=sys.stderr)
     stream = None if args.quiet else sys.stderr
-    result = run_session(cfg, session.dir, SessionOptions(
-        resume=bool(args.resume), virtual=virtual, iterations=args.iterations,
-        progress_stream=stream, config_text=text))
+    try:
+        result = run_session(cfg, session.dir, SessionOptions(
+            resume=bool(args.resume), virtual=virtual, iterations=args.iterations,
+            progress_stream=stream, config_text=text))
+    except (RigError, DAQError):
+        if created:
+            remove_unstarted(session.dir)
+        raise
     emit(args, result, summary_text(result))
     if result["status"] == "interrupted":
         return 130

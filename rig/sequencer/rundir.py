@@ -87,6 +87,26 @@ def utc_stamp(t: float | None = None) -> str:
     return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(time.time() if t is None else t))
 
 
+CONFIG_COPIES = frozenset({"config.toml", "config.source.toml"})  # what RunDir.create writes
+
+
+def remove_unstarted(d: str | Path) -> bool:
+    """Remove a run directory that holds nothing but the config copies RunDir.create wrote:
+    its start failed before the rig ran, and a run that never started leaves no directory
+    behind. Anything else in it (a recording, a state) keeps it. Returns whether it went."""
+    d = Path(d)
+    try:
+        names = {x.name for x in d.iterdir()}
+        if not names <= CONFIG_COPIES:
+            return False
+        for name in names:
+            (d / name).unlink()
+        d.rmdir()
+    except OSError:
+        return False  # kept: the error the caller is raising is the one to tell
+    return True
+
+
 @dataclass
 class RunDir:
     """One run's directory. Create it only after the config has been validated."""

@@ -364,12 +364,14 @@ def test_bad_iterations_are_refused_before_a_session_directory_exists(tmp_path, 
     assert not logs.exists() or not list(logs.iterdir())
 
 
-def test_an_unreachable_device_leaves_no_session_directory(tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("command", ["tune", "identify"])
+def test_an_unreachable_device_leaves_no_session_directory(command, tmp_path, capsys,
+                                                           monkeypatch):
     from rig.cli.app import main
 
     monkeypatch.chdir(tmp_path)
     logs, port = tmp_path / "logs", tmp_path / "no-such-port"
-    rc = main(["tune", "--backend", "serial", "--port", str(port), "--logs", str(logs)])
+    rc = main([command, "--backend", "serial", "--port", str(port), "--logs", str(logs)])
     _one_line_exit_2(rc, capsys.readouterr().err, str(port))
     assert not logs.exists() or not list(logs.iterdir())
 

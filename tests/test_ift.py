@@ -94,6 +94,7 @@ def test_noise_free_gradient_is_the_exact_gradient_of_the_discrete_cost(name):
     assert step.cost == pytest.approx(_cost(theta, pd, exc), rel=1e-12)
 
 
+@pytest.mark.slow
 def test_noise_free_fixed_point_is_the_true_theta():
     plant = PAPER_PLANTS["example1"]
     exc = ift.excitation(1.0, 100.0, H, period_s=30.0)

@@ -74,10 +74,17 @@ def test_a_rig_run_review_as_a_user_sees_it(viewer, tmp_path):
     for name, colours in (("Tank 2 level (cm)", ("level", "setpoint")),
                           ("Pumps (V)", ("pump_cmd", "dist")),
                           ("Controller (V)", ("u", "dhat")),
-                          ("Other tanks (cm)", ("other2", "other3")),
-                          ("Loop timing (us)", ("compute",))):
+                          ("Other tanks (cm)", ("other2", "other3"))):
         for c in colours:
             drawn(img[name], c)
+    # the loop's timing, as measured: one host stall of a millisecond sets the scale, and
+    # then the microsecond lines lie on top of one another at the bottom; together they
+    # are drawn across the plot whatever the machine did
+    timing = img["Loop timing (us)"]
+    lines = sum(_screenshot.colour_mask(timing, COLOURS[c]) for c in ("lateness", "compute",
+                                                                      "rtt")) > 0
+    t_span = _screenshot.column_span(lines)
+    assert t_span[1] - t_span[0] > 0.85 * timing.shape[1]
     # the whole run in view: the level covers the plot's width, the set-point steps at 150 s
     # of 200 s and the disturbance at 60 s, where they are in the run
     lv = img["Tank 2 level (cm)"]

@@ -386,6 +386,13 @@ def test_remove_unstarted_keeps_a_directory_with_more_than_the_config(tmp_path):
     (worked.dir / "state.json").write_text("{}")
     assert not remove_unstarted(worked.dir)
     assert sorted(p.name for p in worked.dir.iterdir()) == ["config.toml", "state.json"]
+    # only a directory this run made goes: not one opened to resume, not a given empty --out
+    again = RunDir.create(cfg, "tune", out=tmp_path / "again")
+    assert again.fresh and not RunDir.open(again.dir).discard_if_unstarted()
+    (tmp_path / "given").mkdir()
+    given = RunDir.create(cfg, "tune", out=tmp_path / "given")
+    assert not given.fresh and not given.discard_if_unstarted() and given.dir.exists()
+    assert again.discard_if_unstarted() and not again.dir.exists()
 
 
 def _summary(rig_time_s: dict) -> dict:

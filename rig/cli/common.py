@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -129,6 +130,20 @@ def create_session(args: argparse.Namespace, cfg: Config, command: str, *, run_s
                          overwrite=getattr(args, "overwrite", False), need_bytes=need)
 
 
+@contextlib.contextmanager
+def nothing_left_if_unstarted(session):
+    """Around a session's run: a start that fails (no device there, a refused input...)
+    leaves no directory behind, as a refusal before create_session does."""
+    from drivers.base import DAQError
+    from rig.errors import RigError
+
+    try:
+        yield
+    except (RigError, DAQError):
+        session.discard_if_unstarted()
+        raise
+
+
 def human(args: argparse.Namespace, *lines: str) -> None:
     """Human-readable text: stdout normally, stderr under --json."""
     stream = sys.stderr if getattr(args, "json", False) else sys.stdout
@@ -151,17 +166,26 @@ def emit(args: argparse.Namespace, result: dict, text: str | None = None) -> Non
         print(text)
 
 
-def positive_number(text: str) -> float:
-    """A finite number > 0 (argparse type)."""
+def _number(text: str, ok, what: str) -> float:
     import math
 
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    if not (ok(v) and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
     return v
+
+
+def positive_number(text: str) -> float:
+    """A finite number > 0 (argparse type)."""
+    return _number(text, lambda v: v > 0, "a positive number")
+
+
+def nonnegative_number(text: str) -> float:
+    """A finite number >= 0 (argparse type)."""
+    return _number(text, lambda v: v >= 0, "a number >= 0")
 
 
 def parse_triple(text: str, what: str = "k,T,tau") -> tuple[float, float, float]:

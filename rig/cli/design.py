@@ -27,41 +27,22 @@ KEYS = ("rho", "beta", "Tm", "Tf", "Ke", "Q", "mst", "stable", "rs_margin", "iae
 UNSTABLE = "n/a (nominally unstable)"
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
-
-
-def _nonneg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (v >= 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return v
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from rig.cli.common import add_json_option
+    from rig.cli.common import add_json_option, nonnegative_number, positive_number
 
     g = p.add_argument_group("nominal model k e^{-tau s}/(T s + 1)")
-    g.add_argument("--k", type=_positive, required=True, help="static gain (cm/V)")
-    g.add_argument("--T", type=_positive, required=True, help="time constant (s)")
-    g.add_argument("--tau", type=_positive, required=True, help="time delay (s)")
+    g.add_argument("--k", type=positive_number, required=True, help="static gain (cm/V)")
+    g.add_argument("--T", type=positive_number, required=True, help="time constant (s)")
+    g.add_argument("--tau", type=positive_number, required=True, help="time delay (s)")
     d = p.add_argument_group("design")
-    d.add_argument("--lam", type=_positive, default=1.0,
+    d.add_argument("--lam", type=positive_number, default=1.0,
                    help="normalised filter time constant, Tf = lam tau (default 1)")
-    d.add_argument("--mst", type=_positive, default=2.0,
+    d.add_argument("--mst", type=positive_number, default=2.0,
                    help="robustness target Mst = max(|S|, |T|) (default 2.0)")
     d.add_argument("--method", choices=("exact", "correlation"), default="exact",
                    help="how beta is found from Mst (default exact)")
-    d.add_argument("--beta", type=_nonneg, help="analyse this beta instead of solving for one")
+    d.add_argument("--beta", type=nonnegative_number,
+                   help="analyse this beta instead of solving for one")
     add_json_option(p)
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 HELP = "identify the FOPDT model of the rig: reach the operating point, step the pump, fit"
 DESCRIPTION = """The first step of `rig tune`, on its own.
@@ -34,28 +33,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.base import DAQError
-    from rig.cli.common import config_source_text, create_session, emit, resolve_config
+    from rig.cli.common import (
+        config_source_text,
+        create_session,
+        emit,
+        nothing_left_if_unstarted,
+        resolve_config,
+    )
     from rig.cli.tune import SessionOptions, run_session
-    from rig.errors import RigError
     from rig.files import atomic_write_json, atomic_write_text
     from rig.sequencer import report
-    from rig.sequencer.rundir import remove_unstarted
     from rig.sequencer.state import StateStore
 
     cfg = resolve_config(args)
     virtual = not args.realtime and (cfg.daq.backend == "sim" or args.lockstep)
-    created = not (args.out and Path(args.out).exists())  # (an --out given may hold a run)
     session = create_session(args, cfg, "identify")
-    try:
+    with nothing_left_if_unstarted(session):
         out = run_session(cfg, session.dir, SessionOptions(
             virtual=virtual, command="identify",
             progress_stream=None if args.quiet else sys.stderr,
             config_text=config_source_text(args)))
-    except (RigError, DAQError):
-        if created:  # a start that failed (no device there...) leaves no directory behind
-            remove_unstarted(session.dir)
-        raise
     state = out["state"]
     ident = state.values.get("identify")
     result = {"session": str(session.dir), "completed": state.status == "completed",

@@ -7,7 +7,6 @@ import math
 import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -93,15 +92,13 @@ def _controller(args, cfg: Config):
 def _newest_controller_hint(logs) -> str:
     """Where the newest `rig tune` left its controller, as a hint: the rig does not pick a
     controller for the pumps by itself."""
-    from rig.sequencer.rundir import DEFAULT_ROOT, STAMPED
+    from rig.sequencer.rundir import newest_session
 
-    root = Path(logs) if logs else DEFAULT_ROOT
     try:
-        found = sorted(d / "controller.toml" for d in root.iterdir()
-                       if STAMPED.match(d.name) and (d / "controller.toml").is_file())
+        found = newest_session(logs, "controller.toml")
     except OSError:
         return ""
-    return f"; the newest from rig tune: --controller {found[-1]}" if found else ""
+    return f"; the newest from rig tune: --controller {found / 'controller.toml'}" if found else ""
 
 
 def _stability(args, cfg: Config, design) -> tuple[dict, str | None]:

@@ -130,8 +130,10 @@ def _completed_result(d: Path, cfg: Config, state: Any) -> dict:
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         complete = False
     if not complete:
-        return report.write(d, cfg, state)
-    return {**report.build_result(d, state), "files": files}
+        return {**report.write(d, cfg, state), "already_completed": True,
+                "report_rewritten": True}
+    return {**report.build_result(d, state), "files": files, "already_completed": True,
+            "report_rewritten": False}
 
 
 def _start_state(cfg: Config, d: Path, store: Any, o: SessionOptions):
@@ -343,10 +345,15 @@ def summary_text(result: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.base import DAQError
-    from rig.cli.common import config_source_text, create_session, emit, resolve_config
+    from rig.cli.common import (
+        config_source_text,
+        create_session,
+        emit,
+        nothing_left_if_unstarted,
+        resolve_config,
+    )
     from rig.errors import RigError
-    from rig.sequencer.rundir import RunDir, remove_unstarted
+    from rig.sequencer.rundir import RunDir
     from rig.sequencer.state import StateStore
 
     if args.resume:
@@ -359,7 +366,6 @@ def run(args: argparse.Namespace) -> int:
         cfg = resolve_config(args)
         text = config_source_text(args)
     virtual = not args.realtime and (cfg.daq.backend == "sim" or args.lockstep)
-    created = False
     if not args.resume:
         if args.out and StateStore(args.out).exists():  # before anything is written there
             raise RigError(f"{args.out}: already holds a tuning session; continue it with "
@@ -368,22 +374,17 @@ def run(args: argparse.Namespace) -> int:
         from rig.sequencer.plans import estimate_s
 
         n = cfg.tuning.iterations if args.iterations is None else args.iterations
-        created = not (args.out and Path(args.out).exists())
         session = create_session(args, cfg, "tune", run_s=sum(estimate_s(cfg, n).values()))
-    else:
-        store = StateStore(session.dir)
-        if store.exists() and store.load().status == "completed":
-            print(f"rig tune: {args.resume}: already completed; nothing to run (its report "
-                  "stands as written)", file=sys.stderr)
     stream = None if args.quiet else sys.stderr
-    try:
+    with nothing_left_if_unstarted(session):  # (a resumed session is never removed)
         result = run_session(cfg, session.dir, SessionOptions(
             resume=bool(args.resume), virtual=virtual, iterations=args.iterations,
             progress_stream=stream, config_text=text))
-    except (RigError, DAQError):
-        if created:
-            remove_unstarted(session.dir)
-        raise
+    if result.get("already_completed"):
+        kept = ("its missing report files written again" if result["report_rewritten"]
+                else "its report stands as written")
+        print(f"rig tune: {args.resume}: already completed; nothing to run ({kept})",
+              file=sys.stderr)
     emit(args, result, summary_text(result))
     if result["status"] == "interrupted":
         return 130

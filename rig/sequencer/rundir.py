@@ -67,20 +67,28 @@ def _check_out(d: Path, overwrite: bool) -> None:
 STAMPED = re.compile(r"^\d{8}T\d{6}Z_")  # the names RunDir.create gives under logs/
 
 
-def newest_recorded(root: str | Path | None = None) -> Path:
-    """The newest session directory under logs/ (or root) that holds a recording. By the
-    UTC stamp in its name, not the file times: a logs/ copied from the rig keeps its names
-    but seldom its times."""
+def newest_session(root: str | Path | None, holding: str) -> Path | None:
+    """The newest session directory under logs/ (or root) holding a file that matches the
+    glob `holding`, None when there is none. By the UTC stamp in its name, not the file
+    times: a logs/ copied from the rig keeps its names but seldom its times. OSError when
+    root cannot be listed."""
     root = Path(root) if root is not None else DEFAULT_ROOT
+    dirs = [d for d in root.iterdir() if STAMPED.match(d.name) and d.is_dir()
+            and any(d.glob(holding))]
+    return max(dirs, key=lambda d: d.name) if dirs else None
+
+
+def newest_recorded(root: str | Path | None = None) -> Path:
+    """The newest session directory that holds a recording (RigError: none)."""
+    where = Path(root) if root is not None else DEFAULT_ROOT
     try:
-        dirs = [d for d in root.iterdir() if STAMPED.match(d.name) and d.is_dir()
-                and any(d.glob("*.mcap"))]
+        found = newest_session(root, "*.mcap")
     except OSError as e:
-        raise RigError(f"{root}: cannot list recorded runs ({e.strerror}); give RUN, or "
+        raise RigError(f"{where}: cannot list recorded runs ({e.strerror}); give RUN, or "
                        "--logs DIR") from None
-    if not dirs:
-        raise RigError(f"{root}: no recorded run there; give RUN, or --logs DIR")
-    return max(dirs, key=lambda d: d.name)
+    if found is None:
+        raise RigError(f"{where}: no recorded run there; give RUN, or --logs DIR")
+    return found
 
 
 def utc_stamp(t: float | None = None) -> str:
@@ -113,6 +121,7 @@ class RunDir:
 
     dir: Path
     command: str
+    fresh: bool = False  # this run made the directory (not a --resume, not an existing --out)
 
     @classmethod
     def create(cls, cfg: configmod.Config, command: str, *, logs: str | Path | None = None,
@@ -132,11 +141,12 @@ class RunDir:
                 d = root / f"{utc_stamp()}_{command}_{n}"
         if need_bytes:
             check_free_space(d, need_bytes)
+        fresh = not d.exists()
         try:
             d.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise RigError(f"{d}: cannot create the run directory ({e.strerror})") from None
-        s = cls(dir=d, command=command)
+        s = cls(dir=d, command=command, fresh=fresh)
         atomic_write_text(d / "config.toml", configmod.dumps(cfg))
         if config_text is not None:
             atomic_write_text(d / "config.source.toml", config_text)
@@ -150,6 +160,11 @@ class RunDir:
             raise RigError(f"{d}: not a session directory (no config.toml)")
         name = d.name.split("_", 1)[1] if "_" in d.name else d.name
         return cls(dir=d, command=name)
+
+    def discard_if_unstarted(self) -> bool:
+        """After a failed start: remove the directory if this run made it and it holds
+        nothing but the config copies (remove_unstarted). Whether it went."""
+        return self.fresh and remove_unstarted(self.dir)
 
     def path(self, name: str) -> Path:
         return self.dir / name
